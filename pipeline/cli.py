@@ -1,0 +1,220 @@
+"""The ``pipeline`` command. Commands import their stage lazily so ``--help`` and a conversion-only
+install never load torch or Ray."""
+
+from __future__ import annotations
+
+import json
+import sys
+from collections.abc import Callable
+from importlib import import_module
+from pathlib import Path
+from typing import Any, Optional
+
+import typer
+from rich.console import Console
+
+from pipeline.errors import PipelineError
+
+app = typer.Typer(help="SOL-Nav structured observation language pipeline.", no_args_is_help=True)
+run_app = typer.Typer(help="Run a stage of a job manifest: convert, augment, train, eval.", no_args_is_help=True)
+bench_app = typer.Typer(help="Benchmarks: ratios against straightforward references, same run.", no_args_is_help=True)
+app.add_typer(run_app, name="run")
+app.add_typer(bench_app, name="bench")
+
+console = Console(stderr=True)
+
+# stage -> (module, config class, run function). Each run(cfg, **options) returns a JSON-able summary.
+STAGE_ENTRY = {
+    "convert": ("stages.convert", "ConvertConfig", "run"),
+    "augment": ("stages.augment", "AugmentConfig", "run"),
+    "train": ("train.run", "TrainConfig", "run"),
+    "eval": ("eval.run", "EvalConfig", "run"),
+}
+
+SET_HELP = "Override a manifest key, e.g. --set convert.shards=8 (TOML value; repeatable)."
+
+
+def _fail(exc: Exception) -> None:
+    console.print(f"[bold red]error:[/] {exc}")
+    raise typer.Exit(2)
+
+
+def _emit(summary: Any, as_json: bool) -> None:
+    if as_json:
+        sys.stdout.write(json.dumps(summary, indent=2, default=str) + "\n")
+        return
+    from pipeline.report import print_summary
+
+    print_summary(summary)
+
+
+def _run_stage(stage: str, manifest: Path, overrides: list[str], as_json: bool, **options: Any) -> None:
+    from pipeline.config import load_stage_config, to_dict
+
+    mod_name, cls_name, fn_name = STAGE_ENTRY[stage]
+    try:
+        mod = import_module(mod_name)
+        cfg = load_stage_config(manifest, stage, getattr(mod, cls_name), overrides)
+        if not as_json:
+            from pipeline.report import print_config
+
+            print_config(stage, to_dict(cfg))
+        summary = getattr(mod, fn_name)(cfg, progress=not as_json, **options)
+    except PipelineError as exc:
+        _fail(exc)
+    _emit(summary, as_json)
+
+
+def _guard(fn: Callable[[], Any]) -> Any:
+    try:
+        return fn()
+    except PipelineError as exc:
+        _fail(exc)
+
+
+@run_app.command("convert")
+def run_convert(
+    manifest: Path = typer.Argument(..., help="Job manifest (TOML) with a [convert] table."),
+    set_: list[str] = typer.Option([], "--set", help=SET_HELP),
+    jobs: int = typer.Option(1, "-j", "--jobs", help="Worker processes (local executor)."),
+    executor: str = typer.Option("local", "--executor", help="local | ray"),
+    address: Optional[str] = typer.Option(None, "--address", help="Ray cluster address (default: start local)."),
+    actions: Optional[str] = typer.Option(None, "--actions", help="gt | rederive (sets convert.actions)."),
+    no_prompt: bool = typer.Option(False, "--no-prompt", help="Do not store prompt text in samples."),
+    as_json: bool = typer.Option(False, "--json", help="Print the summary as JSON only."),
+) -> None:
+    """Replay episodes in a simulator and write frames/ + samples/ Parquet shards."""
+    extra = list(set_)
+    if actions is not None:
+        extra.append(f"convert.actions={json.dumps(actions)}")
+    if no_prompt:
+        extra.append("convert.write_prompt=false")
+    _run_stage("convert", manifest, extra, as_json, jobs=jobs, executor=executor, address=address)
+
+
+@run_app.command("augment")
+def run_augment(
+    manifest: Path = typer.Argument(..., help="Job manifest (TOML) with an [augment] table."),
+    set_: list[str] = typer.Option([], "--set", help=SET_HELP),
+    noise_copies: Optional[int] = typer.Option(None, "--noise-copies", help="Noisy copies per sample."),
+    as_json: bool = typer.Option(False, "--json", help="Print the summary as JSON only."),
+) -> None:
+    """Paraphrase instructions with an LLM and add masking / replacement noise copies."""
+    extra = list(set_)
+    if noise_copies is not None:
+        extra.append(f"augment.noise_copies={noise_copies}")
+    _run_stage("augment", manifest, extra, as_json)
+
+
+@run_app.command("train")
+def run_train(
+    manifest: Path = typer.Argument(..., help="Job manifest (TOML) with a [train] table."),
+    set_: list[str] = typer.Option([], "--set", help=SET_HELP),
+    as_json: bool = typer.Option(False, "--json", help="Print the summary as JSON only."),
+) -> None:
+    """LoRA fine-tune an encoder with four action heads on samples shards."""
+    _run_stage("train", manifest, list(set_), as_json)
+
+
+@run_app.command("eval")
+def run_eval(
+    manifest: Path = typer.Argument(..., help="Job manifest (TOML) with an [eval] table."),
+    set_: list[str] = typer.Option([], "--set", help=SET_HELP),
+    jobs: int = typer.Option(1, "-j", "--jobs", help="Worker processes (local executor)."),
+    executor: str = typer.Option("local", "--executor", help="local | ray"),
+    address: Optional[str] = typer.Option(None, "--address", help="Ray cluster address."),
+    as_json: bool = typer.Option(False, "--json", help="Print the summary as JSON only."),
+) -> None:
+    """Closed-loop evaluation: NE, SR, OS, SPL, PL, nDTW, SDTW."""
+    _run_stage("eval", manifest, list(set_), as_json, jobs=jobs, executor=executor, address=address)
+
+
+@app.command("demo")
+def demo(
+    out: Path = typer.Option(Path("data/demo"), "--out", help="Output root (scene_datasets/, datasets/)."),
+    scenes: int = typer.Option(6, "--scenes", help="Number of synthetic houses."),
+    episodes_per_scene: int = typer.Option(8, "--episodes-per-scene", help="Episodes per house."),
+    seed: int = typer.Option(0, "--seed"),
+    fmt: str = typer.Option("r2r", "--format", help="r2r | rxr episode file format."),
+    as_json: bool = typer.Option(False, "--json"),
+) -> None:
+    """Write synthetic MP3D-format houses and R2R-CE (or RxR-CE) format episodes."""
+    from pipeline.sim.demo import generate
+
+    _emit(_guard(lambda: generate(out, scenes, episodes_per_scene, seed, fmt, progress=not as_json)), as_json)
+
+
+@app.command("prompt")
+def prompt(
+    file: Path = typer.Argument(..., help='JSON {"instruction": str, "frames": [{"6": {...}}, ...]}'),
+    style: str = typer.Option("paper", "--style", help="paper | solnav_code | compact"),
+) -> None:
+    """Print the prompt rendered from grid values in a JSON file."""
+    from pipeline.obs.prompt import prompt_from_json
+
+    sys.stdout.write(_guard(lambda: prompt_from_json(file, style)))
+
+
+@app.command("inspect")
+def inspect(
+    out: Path = typer.Argument(..., help="A convert or augment output directory."),
+    sample: Optional[str] = typer.Option(None, "--sample", help="sample_id (default: the first sample)."),
+    png: Optional[Path] = typer.Option(None, "--png", help="Draw the sample's grids to this PNG."),
+) -> None:
+    """Show one sample's prompt, and draw its grids as a picture."""
+    from pipeline.inspect import inspect_sample
+
+    sys.stdout.write(_guard(lambda: inspect_sample(out, sample, png)))
+
+
+@app.command("doctor")
+def doctor(as_json: bool = typer.Option(False, "--json")) -> None:
+    """Which Python, packages, simulator backends and devices are found."""
+    from pipeline.doctor import report
+
+    _emit(report(), as_json)
+
+
+@bench_app.command("sop")
+def bench_sop(
+    as_json: bool = typer.Option(False, "--json"),
+    runs: int = typer.Option(200, "--runs"),
+) -> None:
+    """Grid extraction (all three grids) on 640x480 frames: fast vs reference, one core."""
+    from pipeline.obs.bench import bench_sop as fn
+
+    _emit(_guard(lambda: fn(runs=runs)), as_json)
+
+
+@bench_app.command("render")
+def bench_render(
+    scenes: Optional[Path] = typer.Option(None, "--scenes", help="Demo data root (default: generate one)."),
+    as_json: bool = typer.Option(False, "--json"),
+) -> None:
+    """Mesh backend frames/s (224x224, 640x480, sparse) and sparse-vs-full fidelity."""
+    from pipeline.sim.bench import bench_render as fn
+
+    _emit(_guard(lambda: fn(scenes)), as_json)
+
+
+@bench_app.command("convert")
+def bench_convert(as_json: bool = typer.Option(False, "--json")) -> None:
+    """End-to-end convert frames/s at -j 1 and -j 2, bytes per sample with and without prompt."""
+    from stages.convert_bench import bench_convert as fn
+
+    _emit(_guard(fn), as_json)
+
+
+@bench_app.command("latency")
+def bench_latency(
+    checkpoint: Optional[Path] = typer.Option(None, "--checkpoint", help="A train output dir."),
+    as_json: bool = typer.Option(False, "--json"),
+) -> None:
+    """Per-step closed-loop latency: render/semantic, grids + prompt, model forward (median)."""
+    from eval.bench import bench_latency as fn
+
+    _emit(_guard(lambda: fn(checkpoint)), as_json)
+
+
+if __name__ == "__main__":
+    app()

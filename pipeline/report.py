@@ -1,0 +1,37 @@
+"""Terminal output shared by every command: the resolved config and the closing summary."""
+
+from __future__ import annotations
+
+import json
+from typing import Any
+
+from rich.console import Console
+from rich.syntax import Syntax
+from rich.table import Table
+
+console = Console(stderr=True)
+
+
+def print_config(stage: str, cfg: dict[str, Any]) -> None:
+    """Show the resolved config before work starts (it is also stored with the output)."""
+    console.rule(f"[bold]{stage}[/]: resolved config")
+    console.print(Syntax(json.dumps(cfg, indent=2), "json", theme="ansi_dark", background_color="default"))
+
+
+def print_summary(summary: Any) -> None:
+    """One screen: scalars as a two-column table, nested values as JSON; a ``table`` key
+    (markdown text) is printed as is, for metric tables."""
+    if not isinstance(summary, dict):
+        console.print(summary)
+        return
+    table = Table(show_header=False, box=None)
+    for key, value in summary.items():
+        if key == "table":
+            continue
+        text = value if isinstance(value, str) else json.dumps(value, default=str)
+        if len(text) > 200:
+            text = text[:197] + "..."
+        table.add_row(f"[bold]{key}[/]", text)
+    console.print(table)
+    if isinstance(summary.get("table"), str):
+        print(summary["table"])

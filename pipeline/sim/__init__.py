@@ -1,0 +1,1 @@
+"""Simulators: one protocol (:mod:`pipeline.sim.base`), two backends (``mesh`` embedded, ``habitat``)."""

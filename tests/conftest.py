@@ -1,0 +1,41 @@
+"""Shared fixtures: a small synthetic demo dataset and its conversion, built once per test session."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+DEMO_MANIFEST = REPO / "manifests" / "demo.toml"
+
+
+@pytest.fixture(scope="session")
+def demo_root(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A small demo (R2R-CE format) written by ``pipeline demo``'s generator."""
+    from pipeline.sim.demo import generate
+
+    root = tmp_path_factory.mktemp("demo")
+    generate(root, scenes=3, episodes_per_scene=4, seed=0, fmt="r2r", progress=False)
+    return root
+
+
+def demo_overrides(demo_root: Path, out: Path) -> list[str]:
+    """``--set`` overrides pointing the demo manifest's convert table at a test's own dirs."""
+    return [
+        f'convert.episodes="{demo_root / "datasets" / "R2R_VLNCE_synthetic"}"',
+        f'convert.scenes="{demo_root / "scene_datasets"}"',
+        f'convert.out="{out}"',
+    ]
+
+
+@pytest.fixture(scope="session")
+def demo_convert(demo_root: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The demo converted with the manifest's settings (mesh backend, sparse mode): an output dir."""
+    from pipeline.config import load_stage_config
+    from stages.convert import ConvertConfig, run
+
+    out = tmp_path_factory.mktemp("convert")
+    cfg = load_stage_config(DEMO_MANIFEST, "convert", ConvertConfig, demo_overrides(demo_root, out))
+    run(cfg, progress=False)
+    return out
