@@ -8,7 +8,7 @@ import sys
 from collections.abc import Callable
 from importlib import import_module
 from pathlib import Path
-from typing import Any, Optional
+from typing import Any
 
 import typer
 from rich.console import Console
@@ -16,8 +16,12 @@ from rich.console import Console
 from pipeline.errors import PipelineError
 
 app = typer.Typer(help="SOL-Nav structured observation language pipeline.", no_args_is_help=True)
-run_app = typer.Typer(help="Run a stage of a job manifest: convert, augment, train, eval.", no_args_is_help=True)
-bench_app = typer.Typer(help="Benchmarks: ratios against straightforward references, same run.", no_args_is_help=True)
+run_app = typer.Typer(
+    help="Run a stage of a job manifest: convert, augment, train, eval.", no_args_is_help=True
+)
+bench_app = typer.Typer(
+    help="Benchmarks: ratios against straightforward references, same run.", no_args_is_help=True
+)
 app.add_typer(run_app, name="run")
 app.add_typer(bench_app, name="bench")
 
@@ -49,12 +53,13 @@ def _emit(summary: Any, as_json: bool) -> None:
 
 
 def _run_stage(stage: str, manifest: Path, overrides: list[str], as_json: bool, **options: Any) -> None:
-    from pipeline.config import load_stage_config, to_dict
+    from pipeline.config import load_manifest, load_stage_config, to_dict
 
     mod_name, cls_name, fn_name = STAGE_ENTRY[stage]
     try:
+        doc = load_manifest(manifest)
         mod = import_module(mod_name)
-        cfg = load_stage_config(manifest, stage, getattr(mod, cls_name), overrides)
+        cfg = load_stage_config(doc, stage, getattr(mod, cls_name), overrides)
         if not as_json:
             from pipeline.report import print_config
 
@@ -78,8 +83,8 @@ def run_convert(
     set_: list[str] = typer.Option([], "--set", help=SET_HELP),
     jobs: int = typer.Option(1, "-j", "--jobs", help="Worker processes (local executor)."),
     executor: str = typer.Option("local", "--executor", help="local | ray"),
-    address: Optional[str] = typer.Option(None, "--address", help="Ray cluster address (default: start local)."),
-    actions: Optional[str] = typer.Option(None, "--actions", help="gt | rederive (sets convert.actions)."),
+    address: str | None = typer.Option(None, "--address", help="Ray cluster address (default: start local)."),
+    actions: str | None = typer.Option(None, "--actions", help="gt | rederive (sets convert.actions)."),
     no_prompt: bool = typer.Option(False, "--no-prompt", help="Do not store prompt text in samples."),
     as_json: bool = typer.Option(False, "--json", help="Print the summary as JSON only."),
 ) -> None:
@@ -96,7 +101,7 @@ def run_convert(
 def run_augment(
     manifest: Path = typer.Argument(..., help="Job manifest (TOML) with an [augment] table."),
     set_: list[str] = typer.Option([], "--set", help=SET_HELP),
-    noise_copies: Optional[int] = typer.Option(None, "--noise-copies", help="Noisy copies per sample."),
+    noise_copies: int | None = typer.Option(None, "--noise-copies", help="Noisy copies per sample."),
     as_json: bool = typer.Option(False, "--json", help="Print the summary as JSON only."),
 ) -> None:
     """Paraphrase instructions with an LLM and add masking / replacement noise copies."""
@@ -122,7 +127,7 @@ def run_eval(
     set_: list[str] = typer.Option([], "--set", help=SET_HELP),
     jobs: int = typer.Option(1, "-j", "--jobs", help="Worker processes (local executor)."),
     executor: str = typer.Option("local", "--executor", help="local | ray"),
-    address: Optional[str] = typer.Option(None, "--address", help="Ray cluster address."),
+    address: str | None = typer.Option(None, "--address", help="Ray cluster address."),
     as_json: bool = typer.Option(False, "--json", help="Print the summary as JSON only."),
 ) -> None:
     """Closed-loop evaluation: NE, SR, OS, SPL, PL, nDTW, SDTW."""
@@ -158,8 +163,8 @@ def prompt(
 @app.command("inspect")
 def inspect(
     out: Path = typer.Argument(..., help="A convert or augment output directory."),
-    sample: Optional[str] = typer.Option(None, "--sample", help="sample_id (default: the first sample)."),
-    png: Optional[Path] = typer.Option(None, "--png", help="Draw the sample's grids to this PNG."),
+    sample: str | None = typer.Option(None, "--sample", help="sample_id (default: the first sample)."),
+    png: Path | None = typer.Option(None, "--png", help="Draw the sample's grids to this PNG."),
 ) -> None:
     """Show one sample's prompt, and draw its grids as a picture."""
     from pipeline.inspect import inspect_sample
@@ -188,7 +193,7 @@ def bench_sop(
 
 @bench_app.command("render")
 def bench_render(
-    scenes: Optional[Path] = typer.Option(None, "--scenes", help="Demo data root (default: generate one)."),
+    scenes: Path | None = typer.Option(None, "--scenes", help="Demo data root (default: generate one)."),
     as_json: bool = typer.Option(False, "--json"),
 ) -> None:
     """Mesh backend frames/s (224x224, 640x480, sparse) and sparse-vs-full fidelity."""
@@ -207,7 +212,7 @@ def bench_convert(as_json: bool = typer.Option(False, "--json")) -> None:
 
 @bench_app.command("latency")
 def bench_latency(
-    checkpoint: Optional[Path] = typer.Option(None, "--checkpoint", help="A train output dir."),
+    checkpoint: Path | None = typer.Option(None, "--checkpoint", help="A train output dir."),
     as_json: bool = typer.Option(False, "--json"),
 ) -> None:
     """Per-step closed-loop latency: render/semantic, grids + prompt, model forward (median)."""

@@ -13,11 +13,12 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
-import tomllib
 import types
 import typing
 from pathlib import Path
 from typing import Any, Literal, TypeVar, get_args, get_origin
+
+import tomllib
 
 from pipeline.errors import PipelineError
 
@@ -189,11 +190,11 @@ def load_stage_config(
 ) -> T:
     """Read ``[stage]`` from a manifest (path or parsed dict), apply overrides, validate into ``cls``."""
     doc = manifest if isinstance(manifest, dict) else load_manifest(manifest)
-    doc = apply_overrides(doc, overrides or [])
     for text in overrides or []:
-        head = text.split(".", 1)[0].split("=", 1)[0].strip()
+        head = text.split("=", 1)[0].split(".", 1)[0].strip()
         if head != stage and head not in doc:
             raise PipelineError(f"--set {text!r}: unknown section {head!r}")
+    doc = apply_overrides(doc, overrides or [])
     if stage not in doc:
         where = manifest if not isinstance(manifest, dict) else "manifest"
         raise PipelineError(f"{where}: no [{stage}] table")

@@ -18,6 +18,20 @@ def print_config(stage: str, cfg: dict[str, Any]) -> None:
     console.print(Syntax(json.dumps(cfg, indent=2), "json", theme="ansi_dark", background_color="default"))
 
 
+def _flatten(d: dict[str, Any], prefix: str = "", depth: int = 2) -> list[tuple[str, Any]]:
+    """Nested dicts become ``a.b`` rows (two levels), so an inventory reads as a table."""
+    rows: list[tuple[str, Any]] = []
+    for key, value in d.items():
+        if not prefix and key == "table":
+            continue
+        name = f"{prefix}{key}"
+        if isinstance(value, dict) and value and depth > 1:
+            rows.extend(_flatten(value, f"{name}.", depth - 1))
+        else:
+            rows.append((name, value))
+    return rows
+
+
 def print_summary(summary: Any) -> None:
     """One screen: scalars as a two-column table, nested values as JSON; a ``table`` key
     (markdown text) is printed as is, for metric tables."""
@@ -25,9 +39,7 @@ def print_summary(summary: Any) -> None:
         console.print(summary)
         return
     table = Table(show_header=False, box=None)
-    for key, value in summary.items():
-        if key == "table":
-            continue
+    for key, value in _flatten(summary):
         text = value if isinstance(value, str) else json.dumps(value, default=str)
         if len(text) > 200:
             text = text[:197] + "..."

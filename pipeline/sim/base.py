@@ -36,7 +36,9 @@ class CameraConfig:
         if not 0 < self.hfov_deg < 180:
             raise PipelineError(f"camera.hfov_deg: must be in (0, 180), got {self.hfov_deg}")
         if not 0 <= self.min_depth < self.max_depth:
-            raise PipelineError(f"camera: need 0 <= min_depth < max_depth, got {self.min_depth}, {self.max_depth}")
+            raise PipelineError(
+                f"camera: need 0 <= min_depth < max_depth, got {self.min_depth}, {self.max_depth}"
+            )
 
 
 @dataclass(frozen=True)

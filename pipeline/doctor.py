@@ -1,0 +1,62 @@
+"""``pipeline doctor``: what this install can do, so a user sees a missing backend before a job fails."""
+
+from __future__ import annotations
+
+import importlib
+import os
+import platform
+import sys
+from importlib.metadata import PackageNotFoundError, version
+from typing import Any
+
+from pipeline import __version__
+
+PACKAGES = (
+    "numpy", "numba", "pyarrow", "trimesh", "embreex", "plyfile", "ray", "datasets", "duckdb", "polars",
+    "torch", "transformers", "peft", "accelerate", "httpx", "habitat-sim",
+)  # fmt: skip
+
+
+def _version(dist: str) -> str | None:
+    try:
+        return version(dist)
+    except PackageNotFoundError:
+        return None
+
+
+def _backend(module: str) -> str:
+    """'ok' if the backend's module imports, else the import error (habitat-sim's is the common one)."""
+    try:
+        importlib.import_module(module)
+    except Exception as exc:  # any import failure is a finding to report, not a crash
+        return f"unavailable: {type(exc).__name__}: {exc}"
+    return "ok"
+
+
+def _devices() -> dict[str, Any]:
+    info: dict[str, Any] = {"cpu_count": os.cpu_count()}
+    try:
+        import torch
+    except ImportError:
+        info["torch"] = "not installed (pip install 'solnav-pipeline[train]')"
+        return info
+    info["cuda"] = torch.cuda.is_available()
+    if torch.cuda.is_available():
+        info["gpus"] = [torch.cuda.get_device_name(i) for i in range(torch.cuda.device_count())]
+        info["bf16"] = torch.cuda.is_bf16_supported()
+    return info
+
+
+def report() -> dict[str, Any]:
+    """A JSON-able inventory: Python, package versions, simulator backends, devices."""
+    return {
+        "solnav-pipeline": __version__,
+        "python": sys.version.split()[0],
+        "platform": platform.platform(),
+        "packages": {p: _version(p) or "missing" for p in PACKAGES},
+        "backends": {
+            "mesh": _backend("embreex"),
+            "habitat": _backend("habitat_sim"),
+        },
+        "devices": _devices(),
+    }
