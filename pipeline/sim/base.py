@@ -64,8 +64,11 @@ class SimConfig:
     agent: AgentConfig = field(default_factory=AgentConfig)
     actions: ActionSpaceConfig = field(default_factory=ActionSpaceConfig)
     render: Literal["full", "sparse"] = "sparse"
-    sparse_rays: int = 4
-    """Sparse mode: rays per side of each cell of the common grid refinement (4 -> 16 rays a cell)."""
+    sparse_rays: int = 10
+    """Sparse mode: rays per side of each cell of the common grid refinement (10 -> 100 rays a cell, a
+    120x120 sample image; meets 99% cell agreement with margin in ``pipeline bench render``)."""
+    sparse_refinement: int = 12
+    """Sparse mode: L, the common refinement of the grids (a multiple of every resolution; 12 for 6/4/2)."""
     scene_dataset_config: Path | None = None
     """habitat only: an ``mp3d.scene_dataset_config.json`` for newer habitat-sim versions."""
     gpu_device_id: int = 0

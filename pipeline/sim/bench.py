@@ -1,0 +1,191 @@
+"""``pipeline bench render``: mesh-backend frames/s per core, and sparse-vs-full grid fidelity.
+
+Frames per core: frames divided by the process CPU time (every thread counted; the best of two
+passes, so other load on a shared machine distorts it less). Fidelity: the grid extractor on the sparse
+sample image against the same extractor on the full 640x480 frame at the same pose, per grid cell:
+semantic and colour agreement, absolute depth error. Poses are taken along the demo's gt trajectories
+(every few steps)."""
+
+from __future__ import annotations
+
+import gzip
+import json
+import math
+import tempfile
+import time
+from dataclasses import replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from pipeline.errors import PipelineError
+from pipeline.obs.actions import habitat_to_solnav
+from pipeline.sim.base import CameraConfig, Pose, SimConfig, yaw_from_quaternion
+from pipeline.sim.mesh import MeshSimulator
+
+RESOLUTIONS = (6, 4, 2)
+
+
+def _poses(root: Path, max_poses: int) -> list[tuple[Path, Pose]]:
+    """Poses along the gt trajectories of the first split file found under ``root/datasets``."""
+    files = sorted(p for p in (root / "datasets").rglob("*.json.gz") if not p.name.endswith("_gt.json.gz"))
+    if not files:
+        raise PipelineError(f"{root}: no episode files under datasets/ (run `pipeline demo --out {root}`)")
+    sim = MeshSimulator(SimConfig())
+    out: list[tuple[Path, Pose]] = []
+    per_traj: list[list[tuple[Path, Pose]]] = []
+    for f in files:
+        gt_path = f.with_name(f.name.replace(".json.gz", "_gt.json.gz"))
+        with gzip.open(f, "rt") as fh:
+            episodes = json.load(fh)["episodes"]
+        gt = {}
+        if gt_path.is_file():
+            with gzip.open(gt_path, "rt") as fh:
+                gt = json.load(fh)
+        seen = set()
+        for e in episodes:
+            tid = str(e.get("trajectory_id", e["episode_id"]))
+            if tid in seen or str(e["episode_id"]) not in gt:
+                continue
+            seen.add(tid)
+            glb = root / "scene_datasets" / e["scene_id"]
+            sim.open_scene(glb)
+            sim.set_pose(
+                Pose(np.asarray(e["start_position"], float), yaw_from_quaternion(e["start_rotation"]))
+            )
+            poses = []
+            for k, a in enumerate(habitat_to_solnav(gt[str(e["episode_id"])]["actions"])):
+                if k % 5 == 0:
+                    poses.append((glb, sim.get_pose()))
+                sim.step(a)
+            per_traj.append(poses)
+    # Round-robin over trajectories so a small budget still spans every scene.
+    k = 0
+    while len(out) < max_poses and any(k < len(p) for p in per_traj):
+        out.extend(p[k] for p in per_traj if k < len(p))
+        k += 1
+    return out[:max_poses]
+
+
+def _time(
+    sim: MeshSimulator, poses: list[tuple[Path, Pose]], mode: str, repeats: int = 2
+) -> tuple[float, float]:
+    """(frames per CPU second, frames per wall second), the best of ``repeats`` passes over the poses
+    (the best pass is the least disturbed by other load on the machine)."""
+    poses = sorted(poses, key=lambda gp: str(gp[0]))  # scene by scene, as convert replays them
+    for glb, _ in poses:
+        sim.open_scene(glb)  # load every scene before timing
+    render = sim.render_sparse if mode == "sparse" else sim.render_full
+    best_cpu = best_wall = math.inf
+    for _ in range(repeats):
+        wall0, cpu0 = time.perf_counter(), time.process_time()
+        for glb, pose in poses:
+            sim.open_scene(glb)
+            sim.set_pose(pose)
+            render()
+        best_wall = min(best_wall, time.perf_counter() - wall0)
+        best_cpu = min(best_cpu, time.process_time() - cpu0)
+    return len(poses) / best_cpu, len(poses) / best_wall
+
+
+def _fidelity(poses: list[tuple[Path, Pose]], cfg: SimConfig, ks: list[int]) -> dict[str, Any]:
+    from pipeline.obs.grids import extract_grids
+
+    full_sim = MeshSimulator(cfg)
+    stats: dict[int, dict[str, list[float]]] = {k: {} for k in ks}
+    for glb, pose in poses:
+        full_sim.open_scene(glb)
+        full_sim.set_pose(pose)
+        o = full_sim.render_full()
+        ref = extract_grids(o.rgb, o.depth, o.semantic, o.semantic_table, RESOLUTIONS)
+        for k in ks:
+            sim = MeshSimulator(replace(cfg, sparse_rays=k))
+            sim.open_scene(glb)
+            sim.set_pose(pose)
+            s = sim.render_sparse()
+            got = extract_grids(s.rgb, s.depth, s.semantic, s.semantic_table, RESOLUTIONS)
+            for n in RESOLUTIONS:
+                st = stats[k]
+                st.setdefault(f"semantic_{n}", []).extend(
+                    (got[n].semantic == ref[n].semantic).ravel().tolist()
+                )
+                st.setdefault(f"color_{n}", []).extend((got[n].color == ref[n].color).ravel().tolist())
+                st.setdefault(f"depth_{n}", []).extend(np.abs(got[n].depth - ref[n].depth).ravel().tolist())
+    out: dict[str, Any] = {}
+    for k in ks:
+        st = stats[k]
+        row: dict[str, Any] = {"rays_per_frame": (cfg.sparse_refinement * k) ** 2}
+        for n in RESOLUTIONS:
+            row[f"semantic_agreement_{n}"] = float(np.mean(st[f"semantic_{n}"]))
+            row[f"color_agreement_{n}"] = float(np.mean(st[f"color_{n}"]))
+            row[f"median_depth_error_m_{n}"] = float(np.median(st[f"depth_{n}"]))
+        sem = np.concatenate([st[f"semantic_{n}"] for n in RESOLUTIONS])
+        col = np.concatenate([st[f"color_{n}"] for n in RESOLUTIONS])
+        dep = np.concatenate([st[f"depth_{n}"] for n in RESOLUTIONS])
+        row.update(
+            semantic_agreement=float(sem.mean()),
+            color_agreement=float(col.mean()),
+            median_depth_error_m=float(np.median(dep)),
+        )
+        out[str(k)] = row
+    return out
+
+
+def _rounded(d: dict[str, Any], digits: int) -> dict[str, Any]:
+    return {k: round(v, digits) if isinstance(v, float) else v for k, v in d.items()}
+
+
+def bench_render(
+    scenes_root: Path | None = None, max_poses: int = 60, ks: tuple[int, ...] = (4, 8, 10, 12)
+) -> dict[str, Any]:
+    """Frames/s per core (224x224 HFOV 90, 640x480 HFOV 79, sparse at 640x480) and sparse fidelity."""
+    tmp = None
+    if scenes_root is None:
+        from pipeline.sim.demo import generate
+
+        tmp = tempfile.TemporaryDirectory(prefix="solnav-bench-")
+        scenes_root = Path(tmp.name)
+        generate(scenes_root, scenes=3, episodes_per_scene=4, seed=0, fmt="r2r", progress=False)
+    try:
+        poses = _poses(Path(scenes_root), max_poses)
+        cam640 = CameraConfig(640, 480, 79.0, 1.25, 0.0, 10.0)
+        base = SimConfig(camera=cam640)
+        modes = {
+            "full_224x224": (replace(base, camera=CameraConfig(224, 224, 90.0, 1.25, 0.0, 10.0)), "full"),
+            "full_640x480": (base, "full"),
+            **{f"sparse_k{k}": (replace(base, sparse_rays=k), "sparse") for k in ks},
+        }
+        per_core, wall = {}, {}
+        for name, (cfg, mode) in modes.items():
+            per_core[name], wall[name] = _time(MeshSimulator(cfg), poses, mode)
+        full = per_core["full_640x480"]
+        speedup = {f"sparse_k{k}": per_core[f"sparse_k{k}"] / full for k in ks}
+        fidelity = _fidelity(poses, base, list(ks))
+        default_k = base.sparse_rays
+        d = fidelity.get(str(default_k), {})
+        target = {
+            "sparse_rays": default_k,
+            "speedup": speedup.get(f"sparse_k{default_k}", math.nan),
+            "semantic_agreement": d.get("semantic_agreement", math.nan),
+            "color_agreement": d.get("color_agreement", math.nan),
+            "median_depth_error_m": d.get("median_depth_error_m", math.nan),
+        }
+        target["met"] = bool(
+            target["speedup"] >= 10
+            and min(target["semantic_agreement"], target["color_agreement"]) >= 0.99
+            and target["median_depth_error_m"] <= 0.02
+        )
+        return {
+            "scenes_root": str(scenes_root) if tmp is None else "(generated demo: 3 scenes, seed 0)",
+            "poses": len(poses),
+            "refinement": base.sparse_refinement,
+            "fps_per_core": _rounded(per_core, 1),
+            "fps_wall": _rounded(wall, 1),
+            "speedup_vs_full_640x480": _rounded(speedup, 1),
+            **{f"fidelity_k{k}": _rounded(fidelity[str(k)], 5) for k in ks},
+            "target_sparse_default": _rounded(target, 5),
+        }
+    finally:
+        if tmp is not None:
+            tmp.cleanup()

@@ -1,0 +1,554 @@
+"""``pipeline demo``: synthetic MP3D-format houses and R2R-CE / RxR-CE format episodes.
+
+Layout (``docs/contracts.md``)::
+
+    {out}/scene_datasets/synthetic/{scene}/{scene}.glb | _semantic.ply | .house | .navmap.npz
+    {out}/datasets/R2R_VLNCE_synthetic/{split}/{split}.json.gz | {split}_gt.json.gz          (fmt="r2r")
+    {out}/datasets/RxR_VLNCE_synthetic/{split}/{split}_{role}.json.gz | ..._{role}_gt.json.gz  (fmt="rxr")
+
+Scenes are stored z-up like MP3D, so reading them goes through the real loader's axis transform. Each
+trajectory is a shortest path (visibility graph on the navigability map, eroded for the widest preset
+agent) from a room to a room one or two doorways away, 5-15 m long; its gt actions come from the greedy
+follower of the format's action space (R2R: 15 deg, RxR: 30 deg) stepping the mesh backend, so replaying
+them reproduces ``locations`` exactly. ``episodes_per_scene`` counts trajectories; each gets up to three
+templated instructions (R2R) or one guide and one follower instruction (RxR). Everything is seeded:
+the same arguments give byte-identical files.
+"""
+
+from __future__ import annotations
+
+import gzip
+import json
+import math
+import re
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from pipeline.errors import PipelineError
+from pipeline.obs.actions import Action, solnav_to_habitat
+from pipeline.obs.semantics import MPCAT40_INDEX
+from pipeline.sim.base import PRESETS, Pose, SimConfig, quaternion_from_yaw, yaw_from_quaternion
+from pipeline.sim.follow import dedup_locations, follow_waypoints
+from pipeline.sim.mesh import PLAN_MARGIN, MeshSimulator, nav_file
+from pipeline.sim.navmap import NavGrid
+from pipeline.sim.scene_io import (
+    HouseCategory,
+    HouseObject,
+    HouseRegion,
+    world_to_mp3d,
+    write_glb,
+    write_house,
+    write_semantic_ply,
+)
+from pipeline.sim.synthetic import CEILING, REGION_CODE, House, build_house
+
+SPLITS = ("train", "val_seen", "val_unseen")
+R2R_DIR = "R2R_VLNCE_synthetic"
+RXR_DIR = "RxR_VLNCE_synthetic"
+NAV_AGENT_HEIGHT = 1.5
+"""The navigability map is rasterised for the tallest preset agent (R2R-CE); shorter agents reuse it."""
+PLAN_RADIUS = max(float(p["agent"].radius) for p in PRESETS.values())  # type: ignore[attr-defined]
+"""Reference paths keep clear of obstacles for the widest preset agent, so every preset can follow them."""
+MIN_PATH, MAX_PATH = 5.0, 15.0
+SUCCESS_RADIUS = 3.0
+MAX_TOKENS = 200
+SALIENT_SKIP = {
+    "door",
+    "wall",
+    "floor",
+    "ceiling",
+    "window",
+    "beam",
+    "lighting",
+    "column",
+    "blinds",
+    "curtain",
+}
+
+
+def _sim_config(fmt: str) -> SimConfig:
+    preset = "rxr_ce" if fmt == "rxr" else "r2r_ce"
+    p = PRESETS[preset]
+    return SimConfig(preset=preset, camera=p["camera"], agent=p["agent"], actions=p["actions"])  # type: ignore[arg-type]
+
+
+def _write_json_gz(path: Path, obj: Any) -> None:
+    """Deterministic gzip (no timestamp, no file name in the header)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    data = json.dumps(obj, separators=(",", ":")).encode()
+    tmp = path.with_name(path.name + ".tmp")
+    with tmp.open("wb") as raw, gzip.GzipFile(filename="", mode="wb", fileobj=raw, mtime=0) as gz:
+        gz.write(data)
+    tmp.replace(path)
+
+
+# ------------------------------------------------------------------------------------------ scenes
+
+
+def write_scene(house: House, scene_dir: Path) -> dict[str, Any]:
+    """The MP3D-format files of one house; returns mesh statistics."""
+    scene_dir.mkdir(parents=True, exist_ok=True)
+    verts, faces, colors, oids = house.mesh()
+    file_verts = world_to_mp3d(verts)
+    name = house.name
+    write_glb(scene_dir / f"{name}.glb", file_verts, faces, colors)
+    write_semantic_ply(scene_dir / f"{name}_semantic.ply", file_verts, faces, oids)
+    used = sorted({o.category for o in house.objects}, key=lambda c: MPCAT40_INDEX[c])
+    cat_index = {c: i for i, c in enumerate(used)}
+    categories = [
+        HouseCategory(i, i + 1, c.replace("_", " "), MPCAT40_INDEX[c], c) for c, i in cat_index.items()
+    ]
+    regions = []
+    for r in house.rooms:
+        c = world_to_mp3d(np.array([[r.center[0], 1.3, r.center[1]]]))[0]
+        regions.append(HouseRegion(r.index, 0, REGION_CODE[r.kind], (c[0], c[1], c[2])))
+    objects = []
+    for o in house.objects:
+        c = world_to_mp3d(o.center[None])[0]
+        objects.append(HouseObject(o.index, o.room, cat_index[o.category], (c[0], c[1], c[2])))
+    lo = world_to_mp3d(np.array([[verts[:, 0].min(), -0.05, verts[:, 2].max()]]))[0]
+    hi = world_to_mp3d(np.array([[verts[:, 0].max(), CEILING + 0.05, verts[:, 2].min()]]))[0]
+    write_house(scene_dir / f"{name}.house", name, categories, regions, objects, (lo, hi))
+    return {"faces": int(len(faces)), "objects": len(house.objects), "categories": used}
+
+
+# ---------------------------------------------------------------------------------------- episodes
+
+
+def _tokenize(text: str) -> list[str]:
+    return re.findall(r"[\w']+|[.,!?;]", text.lower())
+
+
+def _turn_word(before: np.ndarray, after: np.ndarray) -> str:
+    """'left' / 'right' / 'straight' for a heading change (x, z vectors; y up)."""
+    b = before / (np.linalg.norm(before) + 1e-12)
+    a = after / (np.linalg.norm(after) + 1e-12)
+    cross = a[0] * b[1] - a[1] * b[0]  # > 0: ``after`` points to the left of ``before``
+    angle = math.degrees(math.acos(float(np.clip(a @ b, -1.0, 1.0))))
+    if angle < 30:
+        return "straight"
+    if angle > 150:
+        return "around"
+    return "left" if cross > 0 else "right"
+
+
+class _Describer:
+    """Rooms and landmarks along a path, for the instruction templates."""
+
+    def __init__(self, house: House):
+        self.house = house
+        self.salient = [o for o in house.objects if o.category not in SALIENT_SKIP]
+
+    def rooms_along(self, pts: np.ndarray) -> list[tuple[int, int]]:
+        """[(room, index of the first sample in it)] along densely sampled path points."""
+        seq: list[tuple[int, int]] = []
+        for i, r in enumerate(self.house.rooms_at(pts)):
+            if r >= 0 and (not seq or seq[-1][0] != r):
+                seq.append((r, i))
+        return seq
+
+    def landmark(self, room: int, pts: np.ndarray, exclude: set[int]) -> str | None:
+        cands = [o for o in self.salient if o.room == room and o.index not in exclude]
+        if not cands:
+            return None
+        d = [float(np.min(np.linalg.norm(pts - o.center[[0, 2]], axis=1))) for o in cands]
+        o = cands[int(np.argmin(d))]
+        exclude.add(o.index)
+        return o.label
+
+    def door_word(self, at: np.ndarray) -> str:
+        """The door nearest to a point of the path (where it crosses from one room to the next)."""
+        doors = [o for o in self.house.objects if o.category == "door"]
+        if not doors:
+            return "door"
+        return min(doors, key=lambda o: float(np.linalg.norm(o.center[[0, 2]] - at))).label
+
+
+def _densify(path: list[np.ndarray], step: float = 0.25) -> np.ndarray:
+    pts = [path[0]]
+    for a, b in zip(path[:-1], path[1:], strict=True):
+        n = max(1, int(math.ceil(np.linalg.norm(b - a) / step)))
+        pts.extend(a + (b - a) * (k / n) for k in range(1, n + 1))
+    return np.array(pts)
+
+
+def _instructions(
+    house: House, path: list[np.ndarray], start_yaw: float, rng: np.random.Generator, n: int
+) -> list[str]:
+    """``n`` different templated instructions naming the rooms, doors and landmarks along the path."""
+    desc = _Describer(house)
+    pts = _densify(path)
+    seq = desc.rooms_along(pts)
+    rooms = [house.rooms[r].kind for r, _ in seq]
+    used: set[int] = set()
+    marks = [desc.landmark(r, pts[i : i + 12], used) for r, i in seq]
+    goal_room = seq[-1][0]
+    goal_mark = desc.landmark(goal_room, pts[-2:], used) or "doorway"
+    facing = np.array([-math.sin(start_yaw), -math.cos(start_yaw)])
+    first = _turn_word(facing, path[1] - path[0])
+    turns = []
+    for _r, i in seq[1:]:
+        a = pts[max(0, i - 6)]
+        b = pts[i]
+        c = pts[min(len(pts) - 1, i + 6)]
+        turns.append(_turn_word(b - a, c - b))
+    start_phrase = {
+        "straight": "Walk forward",
+        "around": "Turn around",
+        "left": "Turn left",
+        "right": "Turn right",
+    }[first]
+
+    def enter(k: int) -> str:
+        t = turns[k - 1]
+        verb = "go straight" if t in ("straight", "around") else f"turn {t}"
+        return f"{verb} into the {rooms[k]}"
+
+    out = []
+    # Template 1: step by step through each room.
+    door = desc.door_word(pts[seq[1][1]])
+    s = [f"{start_phrase} and leave the {rooms[0]} through the {door}."]
+    for k in range(1, len(rooms)):
+        m = marks[k]
+        s.append(
+            f"{enter(k).capitalize()}" + (f" and walk past the {m}." if m and k < len(rooms) - 1 else ".")
+        )
+    s.append(f"Stop next to the {goal_mark}.")
+    out.append(" ".join(s))
+    # Template 2: landmark first, terse.
+    via = f", passing the {marks[0]}" if marks[0] else ""
+    mid = f" Continue through the {rooms[1]}." if len(rooms) > 2 else ""
+    out.append(
+        f"Exit the {rooms[0]}{via} and go through the {door}.{mid} "
+        f"Enter the {rooms[-1]} and wait by the {goal_mark}."
+    )
+    # Template 3: goal oriented.
+    last = f"turn {turns[-1]} and stop" if turns[-1] in ("left", "right") else "stop"
+    via3 = f" by way of the {rooms[1]}" if len(rooms) > 2 else ""
+    out.append(f"Go to the {rooms[-1]}{via3}. Once you are inside, {last} in front of the {goal_mark}.")
+    order = rng.permutation(len(out))[:n]
+    return [out[int(i)] for i in order]
+
+
+def _hindi(house: House, path: list[np.ndarray]) -> str:
+    """A code-mixed Hindi template (room and object names stay English, as in many RxR hi-IN texts)."""
+    desc = _Describer(house)
+    pts = _densify(path)
+    seq = desc.rooms_along(pts)
+    goal = desc.landmark(seq[-1][0], pts[-2:], set()) or "doorway"
+    return (
+        f"{house.rooms[seq[0][0]].kind} से बाहर निकलिए और {house.rooms[seq[-1][0]].kind} में जाइए। "
+        f"{goal} के पास रुक जाइए।"
+    )
+
+
+def _plan_trajectory(
+    house: House, plan: NavGrid, rng: np.random.Generator, free_cells: np.ndarray, room_of_cell: np.ndarray
+) -> list[np.ndarray] | None:
+    """A shortest path from one room to a room 1-2 doorways away, 5-15 m long."""
+    n_rooms = len(house.rooms)
+    adj = {i: set() for i in range(n_rooms)}
+    for d in house.doors:
+        adj[d.rooms[0]].add(d.rooms[1])
+        adj[d.rooms[1]].add(d.rooms[0])
+    for _ in range(60):
+        a = int(rng.integers(n_rooms))
+        hop1 = sorted(adj[a])
+        hop2 = sorted({c for b in hop1 for c in adj[b]} - {a} - set(hop1))
+        targets = hop2 if hop2 and rng.random() < 0.6 else hop1
+        if not targets:
+            continue
+        b = targets[int(rng.integers(len(targets)))]
+        sa = free_cells[room_of_cell == a]
+        sb = free_cells[room_of_cell == b]
+        if len(sa) == 0 or len(sb) == 0:
+            continue
+        p0 = sa[int(rng.integers(len(sa)))]
+        p1 = sb[int(rng.integers(len(sb)))]
+        path = plan.shortest_path(p0, p1)
+        if path is None:
+            continue
+        length = float(sum(np.linalg.norm(q - p) for p, q in zip(path[:-1], path[1:], strict=True)))
+        if MIN_PATH <= length <= MAX_PATH:
+            return path
+    return None
+
+
+def _waypoints(path: list[np.ndarray], spacing: float = 2.5) -> list[np.ndarray]:
+    """R2R-like reference path: the path's corners plus points so that no gap exceeds ``spacing``."""
+    out = [path[0]]
+    for a, b in zip(path[:-1], path[1:], strict=True):
+        n = max(1, int(math.ceil(np.linalg.norm(b - a) / spacing)))
+        out.extend(a + (b - a) * (k / n) for k in range(1, n + 1))
+    return out
+
+
+def _scene_episodes(
+    house: House, glb: Path, fmt: str, n_traj: int, rng: np.random.Generator
+) -> list[dict[str, Any]]:
+    """Trajectories of one scene: path, start pose, gt actions / locations (format's action space)."""
+    cfg = _sim_config(fmt)
+    sim = MeshSimulator(cfg)
+    sim.open_scene(glb)
+    plan = sim.nav_grid(0.0, PLAN_RADIUS + PLAN_MARGIN)
+    rr, cc = np.nonzero(plan.ok)
+    cells = plan.origin + (np.stack([cc, rr], axis=1) + 0.5) * plan.cell
+    room_of_cell = house.rooms_at(cells)
+    trajectories = []
+    attempts = 0
+    while len(trajectories) < n_traj and attempts < n_traj * 10:
+        attempts += 1
+        path = _plan_trajectory(house, plan, rng, cells, room_of_cell)
+        if path is None:
+            continue
+        waypoints = _waypoints(path)
+        pts3 = [np.array([p[0], 0.0, p[1]]) for p in waypoints]
+        yaw = float(rng.uniform(-math.pi, math.pi))
+        q = quaternion_from_yaw(yaw)
+        start = Pose(pts3[0], yaw_from_quaternion(q))
+        actions, positions, done = follow_waypoints(sim, start, pts3[1:], cfg.actions.forward_m / 2)
+        final = float(np.linalg.norm(positions[-1] - pts3[-1]))
+        if not done or final > 0.5:
+            continue
+        trajectories.append(
+            {
+                "path": path,
+                "reference_path": [[float(v) for v in p] for p in pts3],
+                "start_position": [float(v) for v in pts3[0]],
+                "start_rotation": q,
+                "yaw": start.yaw,
+                "goal": [float(v) for v in pts3[-1]],
+                "geodesic_distance": sim.geodesic_distance(pts3[0], pts3[-1]),
+                "actions": solnav_to_habitat(actions),
+                "forward_steps": sum(1 for a in actions if a == Action.MOVE_FORWARD),
+                "locations": dedup_locations(pts3[0], positions),
+            }
+        )
+    sim.close()
+    return trajectories
+
+
+def replay_deviation(sim: MeshSimulator, traj: dict[str, Any]) -> tuple[float, float]:
+    """(max deviation from gt ``locations`` in m, final distance to the goal) replaying gt actions."""
+    from pipeline.obs.actions import habitat_to_solnav
+
+    start = np.asarray(traj["start_position"], dtype=np.float64)
+    sim.set_pose(Pose(start, yaw_from_quaternion(traj["start_rotation"])))
+    positions = []
+    for a in habitat_to_solnav(traj["actions"]):
+        sim.step(a)
+        positions.append(sim.get_pose().position)
+    locs = np.array(dedup_locations(start, positions))
+    gt = np.array(traj["locations"])
+    if locs.shape != gt.shape:
+        return math.inf, math.inf
+    dev = float(np.max(np.linalg.norm(locs - gt, axis=1)))
+    final = float(np.linalg.norm(locs[-1] - np.asarray(traj["goal"])))
+    return dev, final
+
+
+# -------------------------------------------------------------------------------------------- files
+
+
+def _r2r_files(root: Path, split_eps: dict[str, list[dict[str, Any]]]) -> None:
+    words = sorted({w for eps in split_eps.values() for e in eps for w in _tokenize(e["text"])})
+    itos = ["<PAD>", "<UNK>", *words]
+    stoi = {w: i for i, w in enumerate(itos)}
+    vocab = {
+        "word_list": itos,
+        "word2idx_dict": stoi,
+        "itos": itos,
+        "stoi": stoi,
+        "num_vocab": len(itos),
+        "UNK_INDEX": 1,
+        "PAD_INDEX": 0,
+    }
+    for split in SPLITS:
+        episodes, gt = [], {}
+        for e in split_eps[split]:
+            t = e["traj"]
+            tokens = [stoi.get(w, 1) for w in _tokenize(e["text"])][:MAX_TOKENS]
+            episodes.append(
+                {
+                    "episode_id": e["episode_id"],
+                    "trajectory_id": e["trajectory_id"],
+                    "scene_id": e["scene_id"],
+                    "start_position": t["start_position"],
+                    "start_rotation": t["start_rotation"],
+                    "info": {"geodesic_distance": t["geodesic_distance"]},
+                    "goals": [{"position": t["goal"], "radius": SUCCESS_RADIUS}],
+                    "instruction": {
+                        "instruction_text": e["text"],
+                        "instruction_tokens": tokens + [0] * (MAX_TOKENS - len(tokens)),
+                    },
+                    "reference_path": t["reference_path"],
+                }
+            )
+            gt[str(e["episode_id"])] = {
+                "actions": t["actions"],
+                "forward_steps": t["forward_steps"],
+                "locations": t["locations"],
+            }
+        d = root / split
+        _write_json_gz(d / f"{split}.json.gz", {"episodes": episodes, "instruction_vocab": vocab})
+        _write_json_gz(d / f"{split}_gt.json.gz", gt)
+
+
+def _rxr_files(root: Path, split_eps: dict[str, list[dict[str, Any]]]) -> None:
+    for split in SPLITS:
+        for role in ("guide", "follower"):
+            episodes, gt = [], {}
+            for e in split_eps[split]:
+                if e["role"] != role:
+                    continue
+                t = e["traj"]
+                words = e["text"].split()
+                timed = [
+                    {"word": w, "start_time": round(0.4 * i, 2), "end_time": round(0.4 * i + 0.35, 2)}
+                    for i, w in enumerate(words)
+                ]
+                episodes.append(
+                    {
+                        "episode_id": str(e["episode_id"]),
+                        "trajectory_id": str(e["trajectory_id"]),
+                        "scene_id": e["scene_id"],
+                        "start_position": t["start_position"],
+                        "start_rotation": t["start_rotation"],
+                        "info": {"geodesic_distance": t["geodesic_distance"]},
+                        "goals": [{"position": t["goal"], "radius": SUCCESS_RADIUS}],
+                        "instruction": {
+                            "instruction_id": str(e["instruction_id"]),
+                            "instruction_text": e["text"],
+                            "language": e["language"],
+                            "annotator_id": str(e["annotator_id"]),
+                            "edit_distance": e["edit_distance"],
+                            "timed_instruction": timed,
+                        },
+                        "reference_path": t["reference_path"],
+                    }
+                )
+                gt[str(e["episode_id"])] = {
+                    "actions": t["actions"],
+                    "forward_steps": t["forward_steps"],
+                    "locations": t["locations"],
+                }
+            d = root / split
+            _write_json_gz(d / f"{split}_{role}.json.gz", {"episodes": episodes})
+            _write_json_gz(d / f"{split}_{role}_gt.json.gz", gt)
+
+
+def generate(
+    out: Path, scenes: int, episodes_per_scene: int, seed: int, fmt: str, progress: bool = True
+) -> dict[str, Any]:
+    """Write the demo scenes and episodes under ``out``; returns a JSON-able summary."""
+    if fmt not in ("r2r", "rxr"):
+        raise PipelineError(f"--format: expected 'r2r' or 'rxr', got {fmt!r}")
+    if scenes < 1 or episodes_per_scene < 1:
+        raise PipelineError(
+            f"--scenes / --episodes-per-scene must be >= 1, got {scenes}, {episodes_per_scene}"
+        )
+    t0 = time.perf_counter()
+    out = Path(out)
+    scene_root = out / "scene_datasets" / "synthetic"
+    names = [f"synth{seed % 1000:03d}_{i:02d}" for i in range(scenes)]
+    n_unseen = scenes // 4 if scenes >= 4 else (1 if scenes >= 2 else 0)
+    order = np.random.default_rng([seed, 7]).permutation(scenes)
+    unseen = {names[int(i)] for i in order[:n_unseen]}
+    split_eps: dict[str, list[dict[str, Any]]] = {s: [] for s in SPLITS}
+    scene_info, categories = [], set()
+    episode_id = 1 if fmt == "r2r" else 0
+    trajectory_id = 1
+    max_dev, max_final = 0.0, 0.0
+    replay_sim = MeshSimulator(_sim_config(fmt))
+    from rich.progress import track
+
+    iterator = track(list(enumerate(names)), description="demo scenes") if progress else enumerate(names)
+    for i, name in iterator:
+        rng = np.random.default_rng([seed, i])
+        house = build_house(name, rng)
+        scene_dir = scene_root / name
+        stats = write_scene(house, scene_dir)
+        categories.update(stats["categories"])
+        glb = scene_dir / f"{name}.glb"
+        nf = nav_file(glb)
+        nf.unlink(missing_ok=True)
+        nav_sim = MeshSimulator(_sim_config("r2r"))
+        nav_sim.open_scene(glb)
+        nav_sim.navmap(0.0, NAV_AGENT_HEIGHT).save(nf)
+        trajs = _scene_episodes(house, glb, fmt, episodes_per_scene, rng)
+        replay_sim.open_scene(glb)
+        for k, t in enumerate(trajs):
+            dev, final = replay_deviation(replay_sim, t)
+            max_dev, max_final = max(max_dev, dev), max(max_final, final)
+            # Every 4th path of a seen scene is val_seen (the last one when a scene has 2-3 paths).
+            held = k % 4 == 3 or (2 <= len(trajs) < 4 and k == len(trajs) - 1)
+            split = "val_unseen" if name in unseen else ("val_seen" if held else "train")
+            if fmt == "r2r":
+                n_instr = 3 if rng.random() < 0.8 else 2
+                for text in _instructions(house, t["path"], t["yaw"], rng, n_instr):
+                    split_eps[split].append(
+                        {
+                            "episode_id": episode_id,
+                            "trajectory_id": trajectory_id,
+                            "text": text,
+                            "traj": t,
+                            "scene_id": f"synthetic/{name}/{name}.glb",
+                        }
+                    )
+                    episode_id += 1
+            else:
+                langs = ["en-US", "en-IN", "hi-IN"]
+                for role in ("guide", "follower"):
+                    lang = langs[int(rng.integers(len(langs)))]
+                    text = (
+                        _hindi(house, t["path"])
+                        if lang == "hi-IN"
+                        else _instructions(house, t["path"], t["yaw"], rng, 1)[0]
+                    )
+                    split_eps[split].append(
+                        {
+                            "episode_id": episode_id,
+                            "trajectory_id": trajectory_id,
+                            "instruction_id": episode_id,
+                            "text": text,
+                            "traj": t,
+                            "role": role,
+                            "language": lang,
+                            "annotator_id": int(rng.integers(100)),
+                            "edit_distance": round(float(rng.random()), 3),
+                            "scene_id": f"synthetic/{name}/{name}.glb",
+                        }
+                    )
+                    episode_id += 1
+            trajectory_id += 1
+        scene_info.append(
+            {
+                "scene": name,
+                "split": "val_unseen" if name in unseen else "train/val_seen",
+                "trajectories": len(trajs),
+                **{k: v for k, v in stats.items() if k != "categories"},
+            }
+        )
+    ds_root = out / "datasets" / (R2R_DIR if fmt == "r2r" else RXR_DIR)
+    (_r2r_files if fmt == "r2r" else _rxr_files)(ds_root, split_eps)
+    return {
+        "out": str(out),
+        "format": fmt,
+        "seed": seed,
+        "scenes": scene_info,
+        "episodes": {s: len(v) for s, v in split_eps.items()},
+        "trajectories": {s: len({e["trajectory_id"] for e in v}) for s, v in split_eps.items()},
+        "gt_steps": {
+            s: int(sum(len(t["actions"]) for t in {id(e["traj"]): e["traj"] for e in v}.values()))
+            for s, v in split_eps.items()
+        },
+        "categories": sorted(categories, key=lambda c: MPCAT40_INDEX[c]),
+        "replay_max_location_deviation_m": max_dev,
+        "replay_max_final_distance_m": max_final,
+        "episodes_dir": str(ds_root),
+        "scenes_dir": str(out / "scene_datasets"),
+        "seconds": round(time.perf_counter() - t0, 2),
+    }

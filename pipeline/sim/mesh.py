@@ -1,0 +1,333 @@
+"""The embedded ``mesh`` backend: MP3D-format scenes rendered by ray casting (embree), no habitat-sim.
+
+RGB and depth come from the stage ``.glb`` (texture at the hit's UV or vertex colour, unlit like
+habitat-sim's MP3D rendering), semantics from the separate ``_semantic.ply`` (face ``object_id`` ->
+``.house`` O line -> C line -> mpcat40). When both meshes have the same triangles (the synthetic demo)
+one ray cast serves both. Depth is z-depth: camera rays have a unit forward component, so embree's hit
+parameter *is* the distance along the optical axis.
+
+Sparse mode casts only a stratified sample of rays: for the full frame's L x L common refinement of the
+grids (L = 12 for 6/4/2), k x k pixels of every refinement cell, at the centres of a k x k stratification
+of the cell (deterministic). The result is an (L*k) x (L*k) image whose k x k blocks are those samples,
+so the grid extractor applied to it gives per-cell statistics of the full frame.
+
+Navigation runs on a :class:`~pipeline.sim.navmap.NavMap`: read from ``{scene}.navmap.npz`` beside the
+``.glb`` when present (the demo writes one) or rasterised from the mesh at the agent's floor height.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from functools import lru_cache
+from pathlib import Path
+
+import numpy as np
+from embreex import rtcore_scene
+from embreex.mesh_construction import TriangleMesh
+
+from pipeline.errors import PipelineError
+from pipeline.obs.actions import Action
+from pipeline.obs.semantics import MPCAT40
+from pipeline.sim.base import Observation, Pose, SimConfig
+from pipeline.sim.navmap import NavGrid, NavMap, build_navmap
+from pipeline.sim.scene_io import UNLABELED, VOID, read_glb, read_house, read_semantic_ply, scene_files
+
+PLAN_MARGIN = 0.05
+"""The follower plans on a map eroded this much beyond the agent radius, so quantised headings do not
+graze obstacles (collisions are still checked at the true radius)."""
+LEVEL_TOLERANCE = 0.5
+"""A position belongs to a floor level when its height is within this of the level's floor."""
+SNAP_DISTANCE = 0.5
+"""Geodesic queries move a point this close to the navigable area onto it (habitat snaps to the navmesh)."""
+
+
+def nav_file(glb: Path) -> Path:
+    """Where the mesh backend's navigability map for a scene lives: ``{scene}.navmap.npz``."""
+    return glb.with_suffix(".navmap.npz")
+
+
+class _Caster:
+    """Closest-hit ray queries on one triangle mesh."""
+
+    def __init__(self, vertices: np.ndarray, faces: np.ndarray):
+        self.scene = rtcore_scene.EmbreeScene()
+        TriangleMesh(self.scene, vertices.astype(np.float32), faces.astype(np.int32))
+
+    def run(self, origins: np.ndarray, dirs: np.ndarray) -> dict[str, np.ndarray]:
+        o = np.ascontiguousarray(origins, dtype=np.float32)
+        d = np.ascontiguousarray(dirs, dtype=np.float32)
+        return self.scene.run(o, d, output=1)
+
+    def cast(self, origins: np.ndarray, dirs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        r = self.run(origins, dirs)
+        t = np.where(r["primID"] >= 0, r["tfar"].astype(np.float64), np.inf)
+        return t, r["Ng"]
+
+
+@dataclass
+class _Level:
+    navmap: NavMap
+    grids: dict[float, NavGrid] = field(default_factory=dict)
+
+    def grid(self, radius: float) -> NavGrid:
+        key = round(radius, 6)
+        if key not in self.grids:
+            self.grids[key] = self.navmap.eroded(radius)
+        return self.grids[key]
+
+
+class MeshScene:
+    """One loaded MP3D-format scene: casters, per-face colour and category, navigation levels."""
+
+    def __init__(self, glb: Path):
+        glb, ply, house_path = scene_files(Path(glb))
+        self.path = glb
+        self.render = read_glb(glb)
+        house = read_house(house_path)
+        sem = read_semantic_ply(ply)
+        n_obj = int(max(sem.object_ids.max(initial=-1), max(house.objects, default=-1))) + 1
+        table = house.object_category_table(n_obj)
+        ids = sem.object_ids
+        face_cat = np.where(ids >= 0, table[np.clip(ids, 0, n_obj - 1)], UNLABELED).astype(np.int32)
+        self.caster = _Caster(self.render.vertices, self.render.faces)
+        rf, sf = self.render.faces, sem.faces
+        shared = len(rf) == len(sf) and np.allclose(self.render.vertices[rf], sem.vertices[sf], atol=1e-4)
+        self.sem_caster = None if shared else _Caster(sem.vertices, sem.faces)
+        self.face_category = face_cat
+        self.lo = self.render.vertices.min(axis=0)
+        self.hi = self.render.vertices.max(axis=0)
+        self.levels: list[_Level] = []
+        nf = nav_file(glb)
+        if nf.is_file():
+            self.levels.append(_Level(NavMap.load(nf)))
+
+    def level(self, y: float, agent_height: float) -> _Level:
+        """The floor level at height ``y``; rasterised from the mesh the first time it is needed."""
+        for lv in self.levels:
+            if (
+                abs(lv.navmap.floor_y - y) <= LEVEL_TOLERANCE
+                and lv.navmap.agent_height >= agent_height - 1e-6
+            ):
+                return lv
+        navmap = build_navmap(self.caster.cast, (self.lo, self.hi), y, agent_height)
+        lv = _Level(navmap)
+        self.levels.append(lv)
+        return lv
+
+
+@lru_cache(maxsize=3)
+def _load_scene(path: str, mtime: float) -> MeshScene:
+    return MeshScene(Path(path))
+
+
+def _stratified(n: int, parts: int, k: int) -> np.ndarray:
+    """Pixel indices (parts*k,) along one axis: k stratum centres inside each of ``parts`` cells."""
+    out = np.empty(parts * k, dtype=np.int64)
+    for p in range(parts):
+        a, b = p * n // parts, (p + 1) * n // parts
+        span = max(b - a, 1)
+        out[p * k : (p + 1) * k] = np.minimum(a + ((2 * np.arange(k) + 1) * span) // (2 * k), n - 1)
+    return out
+
+
+class MeshSimulator:
+    """The :class:`~pipeline.sim.base.Simulator` protocol on trimesh-format scenes and embree."""
+
+    def __init__(self, config: SimConfig):
+        for key in ("sparse_rays", "sparse_refinement"):
+            if int(getattr(config, key)) < 1:
+                raise PipelineError(f"sim.{key}: must be >= 1, got {getattr(config, key)}")
+        self.config = config
+        self.scene: MeshScene | None = None
+        self._position = np.zeros(3)
+        self._yaw = 0.0
+        self._rays_key: object = None
+        self._rays: tuple[np.ndarray, np.ndarray, np.ndarray] = (np.zeros(0), np.zeros(0), np.zeros((0, 3)))
+
+    # ----------------------------------------------------------------------------------------- scene
+    def open_scene(self, scene_path: Path) -> None:
+        p = Path(scene_path)
+        if not p.is_file():
+            raise PipelineError(f"{p}: scene mesh not found")
+        self.scene = _load_scene(str(p.resolve()), p.stat().st_mtime)
+
+    def _require_scene(self) -> MeshScene:
+        if self.scene is None:
+            raise PipelineError("simulator: no scene open (call open_scene first)")
+        return self.scene
+
+    def _grid(self, y: float, extra: float = 0.0) -> NavGrid:
+        lv = self._require_scene().level(y, self.config.agent.height)
+        return lv.grid(self.config.agent.radius + extra)
+
+    def navmap(self, y: float, agent_height: float | None = None) -> NavMap:
+        """The open scene's navigability map at floor height ``y`` (rasterised on first use)."""
+        h = self.config.agent.height if agent_height is None else agent_height
+        return self._require_scene().level(y, h).navmap
+
+    def nav_grid(self, y: float, radius: float) -> NavGrid:
+        """The map at ``y`` eroded by ``radius`` (the demo plans its paths on a wider agent's grid)."""
+        return self._require_scene().level(y, self.config.agent.height).grid(radius)
+
+    # ------------------------------------------------------------------------------------------ pose
+    def set_pose(self, pose: Pose) -> None:
+        scene = self._require_scene()
+        p = np.asarray(pose.position, dtype=np.float64).reshape(3)
+        if not self.is_navigable(p):
+            raise PipelineError(
+                f"{scene.path.name}: pose position {p.round(4).tolist()} yaw {pose.yaw:.4f} is off the "
+                f"navigable area (agent radius {self.config.agent.radius} m)"
+            )
+        self._position = p.copy()
+        self._yaw = math.remainder(float(pose.yaw), 2 * math.pi)
+
+    def get_pose(self) -> Pose:
+        return Pose(self._position.copy(), self._yaw)
+
+    def is_navigable(self, p: np.ndarray) -> bool:
+        scene = self._require_scene()
+        p = np.asarray(p, dtype=np.float64).reshape(3)
+        lv = scene.level(float(p[1]), self.config.agent.height)
+        if abs(lv.navmap.floor_y - p[1]) > LEVEL_TOLERANCE:
+            return False
+        return lv.grid(self.config.agent.radius).free_point(float(p[0]), float(p[2]))
+
+    # ---------------------------------------------------------------------------------------- motion
+    def _forward_vector(self) -> np.ndarray:
+        s = self.config.actions.forward_m
+        return np.array([-math.sin(self._yaw) * s, -math.cos(self._yaw) * s])
+
+    def step(self, action: Action) -> bool:
+        a = Action(int(action))
+        if a == Action.STOP:
+            return False
+        if a in (Action.TURN_LEFT, Action.TURN_RIGHT):
+            turn = math.radians(self.config.actions.turn_deg)
+            self._yaw = math.remainder(self._yaw + (turn if a == Action.TURN_LEFT else -turn), 2 * math.pi)
+            return False
+        grid = self._grid(float(self._position[1]))
+        xz = self._position[[0, 2]]
+        d = self._forward_vector()
+        frac = grid.free_segment(xz, xz + d)
+        if frac >= 1.0:
+            new = xz + d
+        else:
+            target = xz + d
+            candidates = [xz + frac * d]
+            if self.config.agent.allow_sliding:
+                # Slide along the obstacle: keep the largest free part of each axis component and end at
+                # the candidate nearest the intended target (habitat projects onto its navmesh).
+                for comp in (np.array([d[0], 0.0]), np.array([0.0, d[1]])):
+                    candidates.append(xz + grid.free_segment(xz, xz + comp) * comp)
+            new = min(candidates, key=lambda c: float(np.linalg.norm(c - target)))
+        self._position = np.array([new[0], self._position[1], new[1]])
+        return frac < 1.0
+
+    def geodesic_distance(self, a: np.ndarray, b: np.ndarray) -> float:
+        a = np.asarray(a, dtype=np.float64).reshape(3)
+        b = np.asarray(b, dtype=np.float64).reshape(3)
+        grid = self._grid(float(a[1]))
+        pa = grid.snap(a[[0, 2]], SNAP_DISTANCE)
+        pb = grid.snap(b[[0, 2]], SNAP_DISTANCE)
+        if pa is None or pb is None:
+            return math.inf
+        return grid.distance_to(pa, pb)
+
+    def greedy_action(self, goal: np.ndarray, goal_radius: float) -> Action:
+        """Turn toward the next corner of the shortest path (planned with a safety margin) until the
+        heading is within half a turn of it, then move forward; STOP inside ``goal_radius``, or when one
+        step from the goal and a step would not bring the agent closer."""
+        goal = np.asarray(goal, dtype=np.float64).reshape(3)
+        xz = self._position[[0, 2]]
+        g = goal[[0, 2]]
+        dist = float(np.linalg.norm(g - xz))
+        if dist < goal_radius:
+            return Action.STOP
+        plan = self._grid(float(self._position[1]), PLAN_MARGIN)
+        start = plan.snap(xz, SNAP_DISTANCE)
+        target = plan.snap(g, SNAP_DISTANCE)
+        if start is None or target is None:
+            return Action.STOP
+        aim = plan.next_waypoint(start, target, lookahead=self.config.actions.forward_m)
+        if aim is None:
+            return Action.STOP
+        if np.linalg.norm(aim - xz) < 1e-9:
+            aim = g
+        desired = math.atan2(-(aim[0] - xz[0]), -(aim[1] - xz[1]))
+        err = math.remainder(desired - self._yaw, 2 * math.pi)
+        half = math.radians(self.config.actions.turn_deg) / 2 + 1e-9
+        if abs(err) <= half:
+            step = self._forward_vector()
+            if dist < self.config.actions.forward_m and np.linalg.norm(xz + step - g) >= dist:
+                return Action.STOP
+            return Action.MOVE_FORWARD
+        return Action.TURN_LEFT if err > 0 else Action.TURN_RIGHT
+
+    # ------------------------------------------------------------------------------------------ render
+    def render(self) -> Observation:
+        return self.render_sparse() if self.config.render == "sparse" else self.render_full()
+
+    def render_full(self) -> Observation:
+        cam = self.config.camera
+        rows = np.arange(cam.height)
+        cols = np.arange(cam.width)
+        return self._render_pixels(rows, cols, sparse=False)
+
+    def render_sparse(self) -> Observation:
+        cam = self.config.camera
+        L, k = self.config.sparse_refinement, self.config.sparse_rays
+        rows = _stratified(cam.height, L, k)
+        cols = _stratified(cam.width, L, k)
+        return self._render_pixels(rows, cols, sparse=True)
+
+    def _camera_rays(self, rows: np.ndarray, cols: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Camera-frame ray components (x, y per ray; forward is -1) through pixel centres, cached."""
+        cam = self.config.camera
+        key = (cam, rows.tobytes(), cols.tobytes())
+        if self._rays_key != key:
+            f = cam.width / (2.0 * math.tan(math.radians(cam.hfov_deg) / 2.0))
+            x = (cols + 0.5 - cam.width / 2.0) / f
+            y = -(rows + 0.5 - cam.height / 2.0) / f
+            gx, gy = np.meshgrid(x, y)
+            self._rays = (gx.ravel(), gy.ravel(), np.empty((gx.size, 3), dtype=np.float32))
+            self._rays_key = key
+        return self._rays
+
+    def _render_pixels(self, rows: np.ndarray, cols: np.ndarray, sparse: bool) -> Observation:
+        """Cast one ray through the centre of every full-frame pixel (rows x cols)."""
+        scene = self._require_scene()
+        cam = self.config.camera
+        gx, gy, dirs = self._camera_rays(rows, cols)
+        c, s = math.cos(self._yaw), math.sin(self._yaw)
+        # Camera frame (x right, y up, looking along -z) rotated by yaw about +y.
+        dirs[:, 0] = c * gx - s
+        dirs[:, 1] = gy
+        dirs[:, 2] = -s * gx - c
+        eye = self._position + np.array([0.0, cam.sensor_height, 0.0])
+        origins = np.empty_like(dirs)
+        origins[:] = eye.astype(np.float32)
+        hit = scene.caster.run(origins, dirs)
+        prim = hit["primID"]
+        ok = prim >= 0
+        depth = np.zeros(len(prim), dtype=np.float32)
+        depth[ok] = np.clip(hit["tfar"][ok], cam.min_depth, cam.max_depth)
+        rgb = np.zeros((len(prim), 3), dtype=np.uint8)
+        rgb[ok] = scene.render.color_at(prim[ok], hit["u"][ok], hit["v"][ok])
+        sem = np.full(len(prim), VOID, dtype=np.int32)
+        if scene.sem_caster is None:
+            sem[ok] = scene.face_category[prim[ok]]
+        else:
+            sh = scene.sem_caster.run(origins, dirs)["primID"]
+            sem[sh >= 0] = scene.face_category[sh[sh >= 0]]
+        shape = (len(rows), len(cols))
+        return Observation(
+            rgb=rgb.reshape(*shape, 3),
+            depth=depth.reshape(shape),
+            semantic=sem.reshape(shape),
+            semantic_table=MPCAT40,
+            sparse=sparse,
+        )
+
+    def close(self) -> None:
+        self.scene = None

@@ -1,0 +1,20 @@
+"""``pipeline bench render`` on the demo fixture (few poses: a smoke run of the real measurement)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from pipeline.sim.bench import bench_render
+
+
+@pytest.mark.slow
+def test_bench_render_reports_speed_and_fidelity(demo_root: Path) -> None:
+    r = bench_render(demo_root, max_poses=6, ks=(8,))
+    assert {"full_224x224", "full_640x480", "sparse_k8"} <= r["fps_per_core"].keys()
+    assert r["speedup_vs_full_640x480"]["sparse_k8"] > 3
+    f = r["fidelity_k8"]
+    assert f["rays_per_frame"] == 96 * 96
+    assert f["semantic_agreement"] > 0.9 and f["color_agreement"] > 0.9
+    assert f["median_depth_error_m"] < 0.05
