@@ -102,13 +102,16 @@ def run_augment(
     manifest: Path = typer.Argument(..., help="Job manifest (TOML) with an [augment] table."),
     set_: list[str] = typer.Option([], "--set", help=SET_HELP),
     noise_copies: int | None = typer.Option(None, "--noise-copies", help="Noisy copies per sample."),
+    jobs: int = typer.Option(1, "-j", "--jobs", help="Worker processes (local executor)."),
+    executor: str = typer.Option("local", "--executor", help="local | ray"),
+    address: str | None = typer.Option(None, "--address", help="Ray cluster address."),
     as_json: bool = typer.Option(False, "--json", help="Print the summary as JSON only."),
 ) -> None:
     """Paraphrase instructions with an LLM and add masking / replacement noise copies."""
     extra = list(set_)
     if noise_copies is not None:
         extra.append(f"augment.noise_copies={noise_copies}")
-    _run_stage("augment", manifest, extra, as_json)
+    _run_stage("augment", manifest, extra, as_json, jobs=jobs, executor=executor, address=address)
 
 
 @run_app.command("train")
@@ -138,7 +141,9 @@ def run_eval(
 def demo(
     out: Path = typer.Option(Path("data/demo"), "--out", help="Output root (scene_datasets/, datasets/)."),
     scenes: int = typer.Option(6, "--scenes", help="Number of synthetic houses."),
-    episodes_per_scene: int = typer.Option(8, "--episodes-per-scene", help="Episodes per house."),
+    episodes_per_scene: int = typer.Option(
+        8, "--episodes-per-scene", help="Paths per house (up to 3 instructions each)."
+    ),
     seed: int = typer.Option(0, "--seed"),
     fmt: str = typer.Option("r2r", "--format", help="r2r | rxr episode file format."),
     as_json: bool = typer.Option(False, "--json"),

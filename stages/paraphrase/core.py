@@ -1,0 +1,348 @@
+"""Paraphrase each unique instruction K times through a backend, with a disk cache and validation.
+
+Candidates of an instruction are sampled with seeds ``seed, seed + 1, ...``; the first round asks for K,
+later rounds ask only for what the rejections left missing, up to ``max_candidates`` per instruction. A
+candidate comes from the cache when its (backend, model, template, instruction, seed) was answered before,
+so a rerun after a crash or with a new validation bound makes no repeated calls.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from collections import Counter
+from collections.abc import Sequence
+from contextlib import closing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+from pipeline.errors import PipelineError
+from stages.paraphrase.backends import Backend, OpenAIBackend, Request, TransformersBackend
+from stages.paraphrase.cache import ParaphraseCache, cache_key
+from stages.paraphrase.template import Template, load_template
+from stages.paraphrase.validate import REASONS, ValidationConfig, check, clean, normalize
+
+DEFAULT_BASE_URL = "http://127.0.0.1:8000/v1"
+
+
+@dataclass
+class ParaphraseConfig:
+    """``[augment.paraphrase]``: which model rewrites instructions, how it is asked, what is kept."""
+
+    backend: Literal["none", "openai", "transformers"] = "none"
+    variants: int = 2
+    max_candidates: int = 0
+    model: str = ""
+    base_url: str = ""
+    api_key: str = ""
+    api_key_env: str = "OPENAI_API_KEY"
+    template: Path | None = None
+    seed: int = 0
+    temperature: float = 0.8
+    top_p: float = 0.95
+    max_new_tokens: int = 160
+    concurrency: int = 8
+    timeout_s: float = 60.0
+    retries: int = 4
+    backoff_s: float = 1.0
+    max_backoff_s: float = 30.0
+    unreachable_after: int = 3
+    batch_size: int = 8
+    device: str = "auto"
+    dtype: str = "auto"
+    cache: Path | None = None
+    min_length_ratio: float = 0.5
+    max_length_ratio: float = 2.0
+    max_similarity: float = 0.95
+    min_word_overlap: float = 0.5
+    check_language: bool = True
+    check_directions: bool = True
+
+    def __post_init__(self) -> None:
+        if self.variants < 0:
+            raise PipelineError(f"augment.paraphrase.variants: expected >= 0, got {self.variants}")
+        if self.max_candidates and self.max_candidates < self.variants:
+            raise PipelineError(
+                f"augment.paraphrase.max_candidates: {self.max_candidates} < variants ({self.variants})"
+            )
+        if not 0 < self.min_length_ratio <= 1 <= self.max_length_ratio:
+            raise PipelineError("augment.paraphrase: need 0 < min_length_ratio <= 1 <= max_length_ratio")
+
+    @property
+    def enabled(self) -> bool:
+        return self.backend != "none" and self.variants > 0
+
+    @property
+    def candidates(self) -> int:
+        return self.max_candidates or 2 * self.variants
+
+    def resolved(self) -> ParaphraseConfig:
+        """A copy with model / base URL / key filled from the environment (``OPENAI_BASE_URL``,
+        ``SOLNAV_LLM_MODEL``, ``api_key_env``)."""
+        import dataclasses
+
+        return dataclasses.replace(
+            self,
+            model=self.model or os.environ.get("SOLNAV_LLM_MODEL", ""),
+            base_url=self.base_url or os.environ.get("OPENAI_BASE_URL", DEFAULT_BASE_URL),
+            api_key=self.api_key or os.environ.get(self.api_key_env, ""),
+        )
+
+    OPERATIONAL = frozenset(
+        {
+            "base_url",
+            "api_key",
+            "api_key_env",
+            "concurrency",
+            "timeout_s",
+            "retries",
+            "backoff_s",
+            "max_backoff_s",
+            "unreachable_after",
+            "batch_size",
+            "device",
+            "dtype",
+            "cache",
+        }
+    )
+    """Keys that change how answers are fetched, not which answers are kept (not in the job hash)."""
+
+    def identity(self) -> dict[str, Any]:
+        """The keys that decide the output (hashed into the job's config hash)."""
+        from pipeline.config import to_dict
+
+        return {k: v for k, v in to_dict(self).items() if k not in self.OPERATIONAL}
+
+    def public(self) -> dict[str, Any]:
+        """What is stored in manifests: everything but the key."""
+        from pipeline.config import to_dict
+
+        doc = to_dict(self)
+        doc["api_key"] = "***" if self.api_key else ""
+        return doc
+
+
+def make_backend(cfg: ParaphraseConfig) -> Backend:
+    """The backend ``cfg`` names (``cfg`` already :meth:`ParaphraseConfig.resolved`)."""
+    if cfg.backend == "openai":
+        return OpenAIBackend(
+            cfg.base_url,
+            cfg.model,
+            cfg.api_key,
+            concurrency=cfg.concurrency,
+            timeout_s=cfg.timeout_s,
+            retries=cfg.retries,
+            backoff_s=cfg.backoff_s,
+            max_backoff_s=cfg.max_backoff_s,
+            unreachable_after=cfg.unreachable_after,
+            temperature=cfg.temperature,
+            top_p=cfg.top_p,
+            max_tokens=cfg.max_new_tokens,
+        )
+    if cfg.backend == "transformers":
+        return TransformersBackend(
+            cfg.model,
+            device=cfg.device,
+            dtype=cfg.dtype,
+            batch_size=cfg.batch_size,
+            temperature=cfg.temperature,
+            top_p=cfg.top_p,
+            max_new_tokens=cfg.max_new_tokens,
+        )
+    raise PipelineError(f"augment.paraphrase.backend: {cfg.backend!r} has no backend to make")
+
+
+@dataclass
+class ParaphraseOutcome:
+    """Accepted variants per instruction (in seed order) and the counts the manifest reports."""
+
+    variants: dict[str, list[str]] = field(default_factory=dict)
+    instructions: int = 0
+    requests: int = 0
+    cache_hits: int = 0
+    calls: int = 0
+    accepted: int = 0
+    rejected: Counter = field(default_factory=Counter)
+    errors: Counter = field(default_factory=Counter)
+    failed_instructions: int = 0
+    short_instructions: int = 0
+    seconds: float = 0.0
+
+    def summary(self) -> dict[str, Any]:
+        return {
+            "instructions": self.instructions,
+            "instructions_paraphrased": sum(1 for v in self.variants.values() if v),
+            "instructions_failed": self.failed_instructions,
+            "instructions_short": self.short_instructions,
+            "requests": self.requests,
+            "cache_hits": self.cache_hits,
+            "calls": self.calls,
+            "accepted": self.accepted,
+            "rejected": {r: self.rejected[r] for r in REASONS if self.rejected[r]},
+            "rejected_total": sum(self.rejected.values()),
+            "errors": dict(sorted(self.errors.items())),
+            "seconds": round(self.seconds, 3),
+        }
+
+
+class _Progress:
+    """Rich progress over instructions: rate, cache hits, rejections (a no-op when off)."""
+
+    def __init__(self, total: int, enabled: bool) -> None:
+        self.bar = None
+        if not enabled:
+            return
+        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+        from pipeline.report import console
+
+        self.bar = Progress(
+            TextColumn("paraphrase"),
+            BarColumn(),
+            MofNCompleteColumn(),
+            TextColumn(
+                "{task.fields[rate]:.1f} instr/s  {task.fields[hits]} cache hits  {task.fields[rej]} rejected"
+            ),
+            TimeElapsedColumn(),
+            console=console,
+        )
+        self.bar.start()
+        self.task = self.bar.add_task("paraphrase", total=total, rate=0.0, hits=0, rej=0)
+        self.t0 = time.perf_counter()
+
+    def update(self, done: int, hits: int, rej: int) -> None:
+        if self.bar is None:
+            return
+        rate = done / max(time.perf_counter() - self.t0, 1e-9)
+        self.bar.update(self.task, completed=done, rate=rate, hits=hits, rej=rej)
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.stop()
+
+
+def paraphrase_instructions(
+    items: Sequence[tuple[str, str]],
+    cfg: ParaphraseConfig,
+    cache_path: Path,
+    *,
+    backend: Backend | None = None,
+    progress: bool = False,
+) -> ParaphraseOutcome:
+    """Paraphrase the unique instructions of ``items`` (``(instruction, language)`` pairs).
+
+    ``cfg`` must be resolved. The backend is built only when some candidate is not cached, so a fully
+    cached rerun never loads a model or opens a connection. Failures keep the instruction without
+    variants and are counted; nothing here raises for a bad answer.
+    """
+    t0 = time.perf_counter()
+    template: Template = load_template(cfg.template)
+    vcfg = ValidationConfig(
+        min_length_ratio=cfg.min_length_ratio,
+        max_length_ratio=cfg.max_length_ratio,
+        max_similarity=cfg.max_similarity,
+        min_word_overlap=cfg.min_word_overlap,
+        check_language=cfg.check_language,
+        check_directions=cfg.check_directions,
+    )
+    language: dict[str, str] = {}
+    for text, lang in items:
+        language.setdefault(text, lang)
+    out = ParaphraseOutcome(variants={t: [] for t in language}, instructions=len(language))
+    seen: dict[str, set[str]] = {t: set() for t in language}
+    tried: Counter[str] = Counter()
+    failed: set[str] = set()
+    bar = _Progress(len(language), progress)
+    done = 0
+
+    def key(text: str, seed: int) -> str:
+        return cache_key(cfg.backend, cfg.model, template.digest, text, seed)
+
+    def judge(text: str, seeds: list[int], answers: dict[tuple[str, int], str]) -> bool:
+        """Judge one instruction's answers of this round in seed order (independent of arrival order);
+        True if it needs another round."""
+        for seed in seeds:
+            if (text, seed) not in answers:
+                continue
+            cand = clean(answers.pop((text, seed)))
+            reason = check(text, cand, seen[text], vcfg, language[text])
+            if reason:
+                out.rejected[reason] += 1
+                continue
+            seen[text].add(normalize(cand))
+            out.variants[text].append(cand)
+            out.accepted += 1
+        return len(out.variants[text]) < cfg.variants and tried[text] < cfg.candidates and text not in failed
+
+    def settle(text: str, seeds: list[int], answers: dict[tuple[str, int], str], still: list[str]) -> int:
+        """Judge a fully answered instruction; queue it for the next round or count it done (1)."""
+        if judge(text, seeds, answers):
+            still.append(text)
+            return 0
+        return 1
+
+    made: Backend | None = None
+    open_list = sorted(language)
+    with ParaphraseCache(cache_path) as cache:
+        try:
+            while open_list:
+                # A round: each open instruction asks for the variants it still lacks, with fresh seeds.
+                round_seeds: dict[str, list[int]] = {}
+                for text in open_list:
+                    need = min(cfg.variants - len(out.variants[text]), cfg.candidates - tried[text])
+                    round_seeds[text] = [cfg.seed + tried[text] + k for k in range(need)]
+                    tried[text] += need
+                    out.requests += need
+                answers: dict[tuple[str, int], str] = {}
+                missing: list[Request] = []
+                pending: Counter[str] = Counter()
+                for text, seeds in round_seeds.items():
+                    for seed in seeds:
+                        hit = cache.get(key(text, seed))
+                        if hit is None:
+                            missing.append(Request(text, seed, template.messages(text, language[text])))
+                            pending[text] += 1
+                        else:
+                            answers[(text, seed)] = hit
+                            out.cache_hits += 1
+                still: list[str] = []
+                for text in round_seeds:
+                    if not pending[text]:
+                        done += settle(text, round_seeds[text], answers, still)
+                bar.update(done, out.cache_hits, sum(out.rejected.values()))
+                if missing:
+                    if made is None:
+                        made = backend or make_backend(cfg)
+                    # closing(): on an interrupt the backend drops its queue at once, not at GC.
+                    with closing(made.generate(missing)) as answered:
+                        for i, text_out, error in answered:
+                            req = missing[i]
+                            out.calls += 1
+                            if error is not None:
+                                out.errors[error.split(":")[0]] += 1
+                                failed.add(req.instruction)
+                            else:
+                                cache.put(
+                                    key(req.instruction, req.seed),
+                                    cfg.backend,
+                                    cfg.model,
+                                    template.digest,
+                                    req.instruction,
+                                    req.seed,
+                                    text_out,
+                                )
+                                answers[(req.instruction, req.seed)] = text_out
+                            pending[req.instruction] -= 1
+                            if not pending[req.instruction]:
+                                done += settle(req.instruction, round_seeds[req.instruction], answers, still)
+                                bar.update(done, out.cache_hits, sum(out.rejected.values()))
+                open_list = sorted(still)
+        finally:
+            bar.close()
+            if made is not None and backend is None:
+                made.close()
+    out.failed_instructions = sum(1 for t in failed if not out.variants[t])
+    out.short_instructions = sum(1 for t, v in out.variants.items() if 0 < len(v) < cfg.variants)
+    out.seconds = time.perf_counter() - t0
+    return out
