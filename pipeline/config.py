@@ -18,8 +18,7 @@ import typing
 from pathlib import Path
 from typing import Any, Literal, TypeVar, get_args, get_origin
 
-import tomllib
-
+from pipeline.compat import tomllib
 from pipeline.errors import PipelineError
 
 T = TypeVar("T")

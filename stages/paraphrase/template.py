@@ -13,8 +13,7 @@ import hashlib
 from dataclasses import dataclass
 from pathlib import Path
 
-import tomllib
-
+from pipeline.compat import tomllib
 from pipeline.errors import PipelineError
 
 DEFAULT_SYSTEM = (
