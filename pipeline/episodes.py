@@ -1,0 +1,328 @@
+"""R2R-CE and RxR-CE episode + ground-truth readers (layouts and fields in ``spec/vlnce.md``).
+
+Whole-file problems (a truncated gzip, malformed JSON, a wrong top-level shape, a duplicate id) raise
+:class:`~pipeline.errors.PipelineError` naming the file. Per-episode problems (a missing or mistyped
+field, no gt entry, an unknown scene, an action id out of range, an empty instruction, a language not
+asked for) skip that episode with a reason, so the manifest accounts for every input episode.
+"""
+
+from __future__ import annotations
+
+import gzip
+import json
+import math
+import zlib
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+from pipeline.errors import PipelineError, where
+from pipeline.obs.actions import habitat_to_solnav
+from pipeline.sim.base import yaw_from_quaternion
+
+DatasetKind = Literal["r2r", "rxr"]
+Vec3 = tuple[float, float, float]
+
+SCENE_PREFIX = "data/scene_datasets/"
+"""Some episode files give ``scene_id`` relative to the repository root; strip it (VLN-CE does too)."""
+
+
+@dataclass(frozen=True)
+class Episode:
+    """One instruction on one path, ids as strings, actions already in SOL-Nav ids."""
+
+    dataset: str
+    split: str
+    episode_id: str
+    trajectory_id: str
+    scene: str
+    scene_path: Path
+    start_position: Vec3
+    start_yaw: float
+    goals: tuple[Vec3, ...]
+    goal_radius: float | None
+    reference_path: tuple[Vec3, ...]
+    instruction: str
+    instruction_id: str
+    language: str
+    role: str
+    gt_actions: tuple[int, ...] | None
+    gt_locations: tuple[Vec3, ...] | None
+    source: str
+
+
+@dataclass(frozen=True)
+class Skipped:
+    """An input episode that is not converted, and why (``reason`` is a short code, ``detail`` the text)."""
+
+    split: str
+    episode_id: str
+    reason: str
+    detail: str
+
+
+@dataclass
+class SplitEpisodes:
+    episodes: list[Episode] = field(default_factory=list)
+    skipped: list[Skipped] = field(default_factory=list)
+    files: list[Path] = field(default_factory=list)
+
+
+class _EpisodeProblem(Exception):
+    """Internal: one episode is unusable; carries the reason code and the field."""
+
+    def __init__(self, reason: str, field_name: str | None, message: str) -> None:
+        super().__init__(message)
+        self.reason = reason
+        self.field_name = field_name
+
+
+def load_json_gz(path: Path) -> Any:
+    """Read a gzip'd (or plain ``.json``) file; a truncated or corrupt file raises naming the file."""
+    try:
+        if path.suffix == ".gz":
+            with gzip.open(path, "rt", encoding="utf-8") as fh:
+                return json.load(fh)
+        with path.open("r", encoding="utf-8") as fh:
+            return json.load(fh)
+    except FileNotFoundError:
+        raise PipelineError(f"{path}: file not found") from None
+    except (EOFError, gzip.BadGzipFile, zlib.error) as exc:
+        raise PipelineError(f"{path}: corrupt or truncated gzip file ({exc})") from None
+    except json.JSONDecodeError as exc:
+        raise PipelineError(
+            f"{path}: malformed JSON at line {exc.lineno} column {exc.colno}: {exc.msg}"
+        ) from None
+    except UnicodeDecodeError as exc:
+        raise PipelineError(f"{path}: not UTF-8 text ({exc})") from None
+
+
+def episode_files(
+    dataset: DatasetKind, root: Path, split: str, roles: Sequence[str]
+) -> list[tuple[str, Path, Path]]:
+    """``(role, episodes file, gt file)`` for a split: R2R has one pair, RxR one per role."""
+    d = Path(root) / split
+    if dataset == "r2r":
+        return [("", d / f"{split}.json.gz", d / f"{split}_gt.json.gz")]
+    if dataset == "rxr":
+        return [(r, d / f"{split}_{r}.json.gz", d / f"{split}_{r}_gt.json.gz") for r in roles]
+    raise PipelineError(f"dataset: unknown dataset kind {dataset!r} (expected 'r2r' or 'rxr')")
+
+
+def _vec3(value: Any, name: str) -> Vec3:
+    if not isinstance(value, (list, tuple)) or len(value) != 3:
+        raise _EpisodeProblem("bad_field", name, f"expected [x, y, z], got {value!r}")
+    try:
+        out = tuple(float(v) for v in value)
+    except (TypeError, ValueError):
+        raise _EpisodeProblem("bad_field", name, f"expected numbers, got {value!r}") from None
+    if not all(math.isfinite(v) for v in out):
+        raise _EpisodeProblem("bad_field", name, f"non-finite coordinate in {value!r}")
+    return out  # type: ignore[return-value]
+
+
+def _path(value: Any, name: str) -> tuple[Vec3, ...]:
+    if not isinstance(value, list):
+        raise _EpisodeProblem("bad_field", name, f"expected a list of [x, y, z], got {type(value).__name__}")
+    return tuple(_vec3(p, f"{name}[{i}]") for i, p in enumerate(value))
+
+
+def _require(rec: dict[str, Any], key: str) -> Any:
+    if key not in rec or rec[key] is None:
+        raise _EpisodeProblem("missing_field", key, "required field is missing")
+    return rec[key]
+
+
+def _id(value: Any, name: str) -> str:
+    if isinstance(value, bool) or not isinstance(value, (int, str)) or str(value) == "":
+        raise _EpisodeProblem("bad_field", name, f"expected an int or str id, got {value!r}")
+    return str(value)
+
+
+class _SceneResolver:
+    """Maps ``scene_id`` to a file under the scene root, checking existence once per scene."""
+
+    def __init__(self, scenes_root: Path) -> None:
+        self.root = Path(scenes_root)
+        self._cache: dict[str, Path | None] = {}
+
+    def __call__(self, scene_id: str) -> Path:
+        if scene_id not in self._cache:
+            rel = scene_id[len(SCENE_PREFIX) :] if scene_id.startswith(SCENE_PREFIX) else scene_id
+            p = self.root / rel
+            self._cache[scene_id] = p if p.is_file() else None
+        p = self._cache[scene_id]
+        if p is None:
+            raise _EpisodeProblem(
+                "unknown_scene", "scene_id", f"scene {scene_id!r} not found under {self.root}"
+            )
+        return p
+
+
+def _parse_episode(
+    rec: dict[str, Any],
+    gt: dict[str, Any] | None,
+    *,
+    dataset: str,
+    split: str,
+    role: str,
+    source: str,
+    scenes: _SceneResolver,
+    need_actions: bool,
+) -> Episode:
+    eid = _id(rec.get("episode_id"), "episode_id")
+    tid = _id(rec["trajectory_id"], "trajectory_id") if rec.get("trajectory_id") is not None else eid
+    scene_id = _require(rec, "scene_id")
+    if not isinstance(scene_id, str) or not scene_id:
+        raise _EpisodeProblem("bad_field", "scene_id", f"expected a scene path, got {scene_id!r}")
+    start = _vec3(_require(rec, "start_position"), "start_position")
+    rot = _require(rec, "start_rotation")
+    if not isinstance(rot, (list, tuple)) or len(rot) != 4:
+        raise _EpisodeProblem("bad_field", "start_rotation", f"expected [x, y, z, w], got {rot!r}")
+    try:
+        yaw = yaw_from_quaternion(rot)
+    except (TypeError, ValueError):
+        raise _EpisodeProblem("bad_field", "start_rotation", f"expected numbers, got {rot!r}") from None
+    goals_raw = rec.get("goals") or []
+    if not isinstance(goals_raw, list):
+        raise _EpisodeProblem("bad_field", "goals", f"expected a list, got {type(goals_raw).__name__}")
+    goals = []
+    radius = None
+    for i, g in enumerate(goals_raw):
+        if not isinstance(g, dict):
+            raise _EpisodeProblem("bad_field", f"goals[{i}]", "expected an object with 'position'")
+        goals.append(_vec3(g.get("position"), f"goals[{i}].position"))
+        if i == 0 and g.get("radius") is not None:
+            radius = float(g["radius"])
+    ref = _path(rec.get("reference_path") or [], "reference_path")
+    instr = _require(rec, "instruction")
+    if not isinstance(instr, dict):
+        raise _EpisodeProblem("bad_field", "instruction", "expected an object with 'instruction_text'")
+    text = instr.get("instruction_text")
+    if not isinstance(text, str):
+        raise _EpisodeProblem("missing_field", "instruction.instruction_text", f"expected text, got {text!r}")
+    text = text.strip()
+    if not text:
+        raise _EpisodeProblem("empty_instruction", "instruction.instruction_text", "empty instruction")
+    language = str(instr.get("language") or "en-US")
+    iid = str(instr["instruction_id"]) if instr.get("instruction_id") is not None else eid
+    scene_path = scenes(scene_id)
+
+    actions = locations = None
+    if gt is not None:
+        entry = gt.get(eid)
+        if entry is None:
+            raise _EpisodeProblem("missing_gt", None, "episode has no entry in the gt file")
+        if not isinstance(entry, dict):
+            raise _EpisodeProblem("bad_gt", None, "gt entry is not an object")
+        if need_actions:
+            raw = entry.get("actions")
+            if not isinstance(raw, list) or not raw:
+                raise _EpisodeProblem("bad_gt", "actions", f"expected a non-empty list, got {raw!r}")
+            try:
+                actions = tuple(int(a) for a in habitat_to_solnav(raw))
+            except PipelineError as exc:
+                raise _EpisodeProblem("action_out_of_range", "actions", str(exc)) from None
+        if entry.get("locations") is not None:
+            locations = _path(entry["locations"], "locations")
+    elif need_actions:
+        raise _EpisodeProblem("missing_gt", None, "no gt file, and actions = 'gt' needs one")
+
+    return Episode(
+        dataset=dataset,
+        split=split,
+        episode_id=eid,
+        trajectory_id=tid,
+        scene=Path(scene_id).stem,
+        scene_path=scene_path,
+        start_position=start,
+        start_yaw=yaw,
+        goals=tuple(goals),
+        goal_radius=radius,
+        reference_path=ref,
+        instruction=text,
+        instruction_id=iid,
+        language=language,
+        role=role,
+        gt_actions=actions,
+        gt_locations=locations,
+        source=source,
+    )
+
+
+def _load_episode_list(path: Path) -> list[Any]:
+    doc = load_json_gz(path)
+    if not isinstance(doc, dict) or not isinstance(doc.get("episodes"), list):
+        raise PipelineError(f"{path}: expected a JSON object with an 'episodes' list")
+    return doc["episodes"]
+
+
+def _load_gt(path: Path) -> dict[str, Any]:
+    doc = load_json_gz(path)
+    if not isinstance(doc, dict):
+        raise PipelineError(f"{path}: expected a JSON object keyed by episode id")
+    return {str(k): v for k, v in doc.items()}
+
+
+def read_split(
+    dataset: DatasetKind,
+    root: Path,
+    split: str,
+    scenes_root: Path,
+    *,
+    roles: Sequence[str] = ("guide",),
+    languages: Sequence[str] | None = None,
+    need_actions: bool = True,
+    require_gt: bool = True,
+) -> SplitEpisodes:
+    """Read one split's episodes (+ gt), skipping unusable episodes with a reason.
+
+    ``need_actions``: the gt actions are replayed (``actions = "gt"``), so each must be a valid id.
+    ``require_gt``: a missing gt file is an error; otherwise episodes carry no gt (drift is not measured).
+    """
+    out = SplitEpisodes()
+    scenes = _SceneResolver(scenes_root)
+    langs = set(languages) if languages else None
+    seen: set[str] = set()
+    for role, ep_file, gt_file in episode_files(dataset, root, split, roles):
+        if not ep_file.is_file():
+            raise PipelineError(f"{ep_file}: episode file not found (dataset {dataset!r}, split {split!r})")
+        records = _load_episode_list(ep_file)
+        out.files.append(ep_file)
+        gt = None
+        if gt_file.is_file():
+            gt = _load_gt(gt_file)
+            out.files.append(gt_file)
+        elif require_gt:
+            raise PipelineError(f"{gt_file}: gt file not found (test splits have no ground truth)")
+        for i, rec in enumerate(records):
+            if not isinstance(rec, dict) or "episode_id" not in rec:
+                raise PipelineError(
+                    f"{where(ep_file.name, None, f'episodes[{i}]')}: record has no 'episode_id'"
+                )
+            eid = str(rec["episode_id"])
+            if eid in seen:
+                raise PipelineError(f"{where(ep_file.name, eid)}: duplicate episode id")
+            seen.add(eid)
+            try:
+                ep = _parse_episode(
+                    rec,
+                    gt,
+                    dataset=dataset,
+                    split=split,
+                    role=role,
+                    source=ep_file.name,
+                    scenes=scenes,
+                    need_actions=need_actions,
+                )
+            except _EpisodeProblem as exc:
+                detail = f"{where(ep_file.name, eid, exc.field_name)}: {exc}"
+                out.skipped.append(Skipped(split, eid, exc.reason, detail))
+                continue
+            if langs is not None and ep.language not in langs:
+                detail = f"language {ep.language!r} not in languages {sorted(langs)}"
+                out.skipped.append(Skipped(split, eid, "language_filtered", detail))
+                continue
+            out.episodes.append(ep)
+    return out

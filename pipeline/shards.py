@@ -1,0 +1,420 @@
+"""Parquet shards that survive crashes, their completion records, manifest.json and the dataset card.
+
+Every file under a final name is complete: shards and JSON are written to a temporary name in the same
+directory, flushed, fsynced and renamed (``os.replace`` is atomic on POSIX). A shard's completion record is
+written after its files, so a record that validates (sizes and sha256 match) proves the shard is done.
+Writer options are fixed and no timestamp goes into any file, so the same rows give byte-identical files.
+Convert writes through this module; augment and eval reuse it.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from collections.abc import Iterable, Sequence
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from pipeline.errors import PipelineError
+
+SCHEMA_VERSION = 1
+STATE_DIR = "_state"
+TMP_MARK = ".tmp-"
+
+_DICT = {b"solnav.encoding": b"dictionary"}
+"""Field metadata marking a column for Parquet dictionary encoding. The grid name columns are plain
+``list<string>`` in Arrow (pyarrow cannot read a nested dictionary column whose dictionaries differ
+between row groups in one call) but dictionary-encoded on disk like the top-level dictionary columns."""
+
+
+def frames_schema(resolutions: Sequence[int]) -> pa.Schema:
+    """frames/ (version 1): one row per rendered step; grids row-major, one column triple per resolution."""
+    fields = [
+        pa.field("frames_key", pa.string(), nullable=False),
+        pa.field("dataset", pa.dictionary(pa.int32(), pa.string())),
+        pa.field("split", pa.dictionary(pa.int32(), pa.string())),
+        pa.field("scene", pa.dictionary(pa.int32(), pa.string())),
+        pa.field("step", pa.int32(), nullable=False),
+        pa.field("position", pa.list_(pa.float32(), 3)),
+        pa.field("yaw", pa.float32()),
+        pa.field("action", pa.int8()),
+    ]
+    for n in resolutions:
+        fields += [
+            pa.field(f"depth_{n}", pa.list_(pa.float32(), n * n)),
+            pa.field(f"semantic_{n}", pa.list_(pa.string()), metadata=_DICT),
+            pa.field(f"color_{n}", pa.list_(pa.string()), metadata=_DICT),
+        ]
+    return pa.schema(
+        fields, metadata={"solnav.schema": "frames", "solnav.schema_version": str(SCHEMA_VERSION)}
+    )
+
+
+SAMPLES_SCHEMA = pa.schema(
+    [
+        pa.field("sample_id", pa.string(), nullable=False),
+        pa.field("dataset", pa.dictionary(pa.int32(), pa.string())),
+        pa.field("split", pa.dictionary(pa.int32(), pa.string())),
+        pa.field("scene", pa.dictionary(pa.int32(), pa.string())),
+        pa.field("episode_id", pa.string()),
+        pa.field("trajectory_id", pa.string()),
+        pa.field("instruction_id", pa.string()),
+        pa.field("language", pa.dictionary(pa.int32(), pa.string())),
+        pa.field("instruction", pa.string()),
+        pa.field("step", pa.int32(), nullable=False),
+        pa.field("episode_length", pa.int32()),
+        pa.field("actions", pa.list_(pa.int8(), 4)),
+        pa.field("frames_key", pa.string()),
+        pa.field("frame_steps", pa.list_(pa.int32())),
+        pa.field("prompt", pa.string()),
+        pa.field("prompt_style", pa.dictionary(pa.int32(), pa.string())),
+    ],
+    metadata={"solnav.schema": "samples", "solnav.schema_version": str(SCHEMA_VERSION)},
+)
+
+
+@dataclass(frozen=True)
+class WriterOptions:
+    """Fixed Parquet writer settings (part of the job config, so they key resumability).
+
+    A large data page lets zstd see many neighbouring prompts at once: consecutive steps repeat 17 of
+    their 18 history blocks, which is where most of the compression comes from.
+    """
+
+    compression_level: int = 12
+    data_page_size: int = 8 << 20
+    row_group_rows: int = 0
+    """0: one row group per trajectory; N > 0: whole trajectories packed up to about N rows."""
+
+
+def shard_name(split: str, index: int, count: int) -> str:
+    """HF-style shard file name: ``train-00000-of-00004.parquet``."""
+    return f"{split}-{index:05d}-of-{count:05d}.parquet"
+
+
+def sha256_file(path: Path) -> str:
+    h = hashlib.sha256()
+    with Path(path).open("rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def _tmp_path(path: Path) -> Path:
+    return path.with_name(f".{path.name}{TMP_MARK}{os.getpid()}")
+
+
+def _fsync_dir(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def _publish(tmp: Path, path: Path) -> None:
+    with tmp.open("rb+") as fh:
+        os.fsync(fh.fileno())
+    os.replace(tmp, path)
+    _fsync_dir(path.parent)
+
+
+def write_json_atomic(path: Path, obj: Any) -> None:
+    """Write JSON (sorted keys, stable formatting) to ``path`` via a temporary name."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = _tmp_path(path)
+    tmp.write_text(json.dumps(obj, indent=2, sort_keys=True, default=str) + "\n", encoding="utf-8")
+    _publish(tmp, path)
+
+
+def write_text_atomic(path: Path, text: str) -> None:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = _tmp_path(path)
+    tmp.write_text(text, encoding="utf-8")
+    _publish(tmp, path)
+
+
+@dataclass(frozen=True)
+class ShardInfo:
+    path: str
+    """Relative to the output dir."""
+    rows: int
+    bytes: int
+    sha256: str
+    row_groups: int
+
+
+def _dictionary_columns(schema: pa.Schema) -> list[str]:
+    def is_dict(f: pa.Field) -> bool:
+        return pa.types.is_dictionary(f.type) or (f.metadata or {}).get(b"solnav.encoding") == b"dictionary"
+
+    return [_leaf(f) for f in schema if is_dict(f)]
+
+
+def _leaf(f: pa.Field) -> str:
+    """Parquet column path of a field (writer options name leaves: ``depth_6.list.element``)."""
+    nested = pa.types.is_list(f.type) or pa.types.is_fixed_size_list(f.type)
+    return f"{f.name}.list.element" if nested else f.name
+
+
+def _float_columns(schema: pa.Schema) -> list[str]:
+    def is_float(t: pa.DataType) -> bool:
+        inner = t.value_type if pa.types.is_list(t) or pa.types.is_fixed_size_list(t) else t
+        return pa.types.is_floating(inner)
+
+    return [_leaf(f) for f in schema if is_float(f.type)]
+
+
+class ShardWriter:
+    """Stream tables (one per trajectory, in order) into one Parquet file published atomically on close.
+
+    Row groups follow ``options.row_group_rows``. Dictionary encoding is on for the dictionary columns
+    only and byte-stream-split for the float columns (depth compresses better that way).
+    """
+
+    def __init__(self, out_dir: Path, rel: str, schema: pa.Schema, options: WriterOptions) -> None:
+        self.path = Path(out_dir) / rel
+        self.rel = rel
+        self.schema = schema
+        self.options = options
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self.tmp = _tmp_path(self.path)
+        self.rows = 0
+        self.row_groups = 0
+        self._pending: list[pa.Table] = []
+        self._pending_rows = 0
+        self._writer = pq.ParquetWriter(
+            self.tmp,
+            schema,
+            compression="zstd",
+            compression_level=options.compression_level,
+            use_dictionary=_dictionary_columns(schema),
+            use_byte_stream_split=_float_columns(schema),
+            data_page_size=options.data_page_size,
+            write_statistics=False,
+            store_schema=True,
+        )
+
+    def write(self, table: pa.Table) -> None:
+        table = validate_schema(table, self.schema, self.rel, cast=True)
+        if table.num_rows == 0:
+            return
+        self.rows += table.num_rows
+        self._pending.append(table)
+        self._pending_rows += table.num_rows
+        if self.options.row_group_rows <= 0 or self._pending_rows >= self.options.row_group_rows:
+            self._flush()
+
+    def _flush(self) -> None:
+        if self._pending:
+            table = pa.concat_tables(self._pending)
+            self._writer.write_table(table, row_group_size=table.num_rows)
+            self.row_groups += 1
+        self._pending, self._pending_rows = [], 0
+
+    def close(self) -> ShardInfo:
+        """Finish the file, fsync it and move it to its final name."""
+        self._flush()
+        self._writer.close()
+        size = self.tmp.stat().st_size
+        digest = sha256_file(self.tmp)
+        _publish(self.tmp, self.path)
+        return ShardInfo(self.rel, self.rows, size, digest, self.row_groups)
+
+    def abort(self) -> None:
+        self._writer.close()
+        self.tmp.unlink(missing_ok=True)
+
+
+def write_shard(
+    out_dir: Path, rel: str, groups: Iterable[pa.Table], schema: pa.Schema, options: WriterOptions
+) -> ShardInfo:
+    """Write ``groups`` (one table per trajectory) as one Parquet file under ``out_dir/rel``."""
+    w = ShardWriter(out_dir, rel, schema, options)
+    try:
+        for g in groups:
+            w.write(g)
+    except BaseException:
+        w.abort()
+        raise
+    return w.close()
+
+
+def validate_schema(
+    table: pa.Table | pa.Schema, expected: pa.Schema, file: object, *, cast: bool = False
+) -> Any:
+    """Check that ``table`` has every column of ``expected`` with a compatible type; name what is wrong.
+
+    Extra columns are allowed (augment adds some). With ``cast``, the table is returned cast to
+    ``expected`` (column order and dictionary types as written).
+    """
+    schema = table if isinstance(table, pa.Schema) else table.schema
+    missing = [f.name for f in expected if f.name not in schema.names]
+    if missing:
+        raise PipelineError(f"{file}: missing column(s) {', '.join(missing)}")
+    for f in expected:
+        got = schema.field(f.name).type
+        if not _compatible(got, f.type):
+            raise PipelineError(f"{file}: column {f.name!r} has type {got}, expected {f.type}")
+    if cast and isinstance(table, pa.Table):
+        return table.select(expected.names).cast(expected)
+    return table
+
+
+def _strip_dict(t: pa.DataType) -> pa.DataType:
+    if pa.types.is_dictionary(t):
+        return _strip_dict(t.value_type)
+    if pa.types.is_large_string(t):
+        return pa.string()
+    if pa.types.is_list(t) or pa.types.is_large_list(t) or pa.types.is_fixed_size_list(t):
+        return pa.list_(_strip_dict(t.value_type))
+    return t
+
+
+def _compatible(got: pa.DataType, want: pa.DataType) -> bool:
+    """Same logical type, ignoring dictionary encoding, list flavour and string width (other writers)."""
+    g, w = _strip_dict(got), _strip_dict(want)
+    if g == w:
+        return True
+    if pa.types.is_list(g) and pa.types.is_list(w):
+        return _compatible(g.value_type, w.value_type)
+    if pa.types.is_integer(g) and pa.types.is_integer(w):
+        return True
+    return pa.types.is_floating(g) and pa.types.is_floating(w)
+
+
+def read_table(
+    path: Path, expected: pa.Schema | None = None, columns: Sequence[str] | None = None
+) -> pa.Table:
+    """Read a shard, validating its schema at the door."""
+    try:
+        pf = pq.ParquetFile(path)
+    except (OSError, pa.ArrowInvalid) as exc:
+        raise PipelineError(f"{path}: not a readable Parquet file ({exc})") from None
+    if expected is not None:
+        validate_schema(pf.schema_arrow, expected, path)
+    return pf.read(columns=list(columns) if columns else None)
+
+
+def shard_files(out_dir: Path, kind: str, split: str | None = None) -> list[Path]:
+    """The final (non-temporary) shard files of ``kind`` (``frames`` / ``samples``), sorted."""
+    pattern = f"{split}-*.parquet" if split else "*.parquet"
+    return sorted(p for p in (Path(out_dir) / kind).glob(pattern) if not p.name.startswith("."))
+
+
+# --- completion records ---------------------------------------------------------------------------
+
+
+def record_path(out_dir: Path, shard_id: str) -> Path:
+    return Path(out_dir) / STATE_DIR / f"{shard_id}.json"
+
+
+def write_record(
+    out_dir: Path, shard_id: str, config_hash: str, files: Sequence[ShardInfo], extra: dict
+) -> None:
+    """Mark a shard complete (after its files are in place)."""
+    rec = {"shard": shard_id, "config_hash": config_hash, "files": [asdict(f) for f in files], **extra}
+    write_json_atomic(record_path(out_dir, shard_id), rec)
+
+
+def load_valid_record(
+    out_dir: Path, shard_id: str, config_hash: str, *, verify_hash: bool = True
+) -> dict | None:
+    """The shard's completion record if it exists and its files match it (size, sha256), else None."""
+    p = record_path(out_dir, shard_id)
+    if not p.is_file():
+        return None
+    try:
+        rec = json.loads(p.read_text(encoding="utf-8"))
+    except (OSError, json.JSONDecodeError):
+        return None
+    if rec.get("config_hash") != config_hash:
+        return None
+    for f in rec.get("files", []):
+        fp = Path(out_dir) / f["path"]
+        if not fp.is_file() or fp.stat().st_size != f["bytes"]:
+            return None
+        if verify_hash and sha256_file(fp) != f["sha256"]:
+            return None
+    return rec
+
+
+def remove_temporaries(out_dir: Path) -> int:
+    """Delete temporary files a killed run left behind; returns how many."""
+    n = 0
+    for p in Path(out_dir).rglob(f".*{TMP_MARK}*"):
+        if p.is_file():
+            p.unlink(missing_ok=True)
+            n += 1
+    return n
+
+
+def claim_out_dir(
+    out_dir: Path, stage: str, config: dict[str, Any], config_hash: str, inputs_hash: str | None = None
+) -> bool:
+    """Bind ``out_dir`` to one config (and input files): store them on first use, refuse others later.
+
+    Returns True if the directory was already bound to this config (a rerun).
+    """
+    out_dir = Path(out_dir)
+    p = out_dir / "config.json"
+    if p.is_file():
+        try:
+            prev = json.loads(p.read_text(encoding="utf-8"))
+        except json.JSONDecodeError:
+            raise PipelineError(f"{p}: unreadable; remove the output dir to start over") from None
+        if prev.get("config_hash") != config_hash or prev.get("stage") != stage:
+            raise PipelineError(
+                f"{out_dir}: holds a {prev.get('stage')} run with config hash {prev.get('config_hash')}, "
+                f"this config hashes to {config_hash}; use another out dir or remove it (outputs never mix)"
+            )
+        if prev.get("inputs_sha256") != inputs_hash:
+            raise PipelineError(
+                f"{out_dir}: was converted from other input files (inputs sha256 "
+                f"{prev.get('inputs_sha256')}, now {inputs_hash}); use another out dir or remove it"
+            )
+        return True
+    doc = {"stage": stage, "config_hash": config_hash, "inputs_sha256": inputs_hash, "config": config}
+    write_json_atomic(p, doc)
+    return False
+
+
+# --- manifest + dataset card -----------------------------------------------------------------------
+
+
+def write_manifest(out_dir: Path, manifest: dict[str, Any]) -> Path:
+    p = Path(out_dir) / "manifest.json"
+    write_json_atomic(p, {"schema_version": SCHEMA_VERSION, **manifest})
+    return p
+
+
+def load_manifest_json(out_dir: Path) -> dict[str, Any]:
+    p = Path(out_dir) / "manifest.json"
+    if not p.is_file():
+        raise PipelineError(f"{out_dir}: no manifest.json (not a finished pipeline output)")
+    try:
+        return json.loads(p.read_text(encoding="utf-8"))
+    except json.JSONDecodeError as exc:
+        raise PipelineError(f"{p}: malformed JSON ({exc})") from None
+
+
+def dataset_card(title: str, configs: dict[str, Sequence[str]], body: str) -> str:
+    """README.md with the YAML ``configs`` block ``datasets.load_dataset(dir, name)`` reads.
+
+    ``configs`` maps a config name (``samples``, ``frames``) to its splits; files follow the shard naming.
+    The first config is the default (``load_dataset(dir)`` without a name).
+    """
+    lines = ["---", "configs:"]
+    for i, (name, splits) in enumerate(configs.items()):
+        lines += [f"- config_name: {name}"] + (["  default: true"] if i == 0 else []) + ["  data_files:"]
+        for split in splits:
+            lines += [f"  - split: {split}", f"    path: {name}/{split}-*.parquet"]
+    lines += ["---", "", f"# {title}", "", body.strip(), ""]
+    return "\n".join(lines)

@@ -1,0 +1,830 @@
+"""``pipeline run convert``: replay VLN-CE trajectories in a simulator and write the SOL-Nav corpus.
+
+Plan (in this process): read every split's episodes + gt, group the episodes that share a path (R2R:
+up to three instructions per ``trajectory_id``) into one trajectory when their start pose and actions
+agree, sort trajectories by (scene, key) and cut each split into ``shards`` contiguous pieces. The plan
+depends only on the inputs and the config, so shard names never change on resume.
+
+Work (one task per shard, any executor): open each scene once, replay each trajectory once (gt actions,
+or actions re-derived with the simulator's greedy follower), extract every frame's grids once, write
+``frames/`` rows, then the ``samples/`` rows of every instruction on that trajectory with prompts rendered
+from the stored grids. Shards are published atomically and followed by a completion record; a rerun
+reuses every shard whose record validates. ``manifest.json`` accounts for every input episode.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import time
+from collections import Counter, defaultdict
+from collections.abc import Sequence
+from dataclasses import dataclass, field, replace
+from importlib.metadata import PackageNotFoundError, version
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+import pyarrow as pa
+
+from pipeline.config import config_hash, to_dict
+from pipeline.episodes import Episode, Skipped, read_split
+from pipeline.errors import PipelineError
+from pipeline.executors import run_tasks
+from pipeline.obs.actions import Action, action_chunk
+from pipeline.obs.prompt import PromptConfig, frame_steps, render_prompt
+from pipeline.shards import (
+    SAMPLES_SCHEMA,
+    SCHEMA_VERSION,
+    ShardWriter,
+    WriterOptions,
+    claim_out_dir,
+    dataset_card,
+    frames_schema,
+    load_manifest_json,
+    load_valid_record,
+    remove_temporaries,
+    sha256_file,
+    shard_name,
+    write_manifest,
+    write_record,
+    write_text_atomic,
+)
+from pipeline.sim.base import ActionSpaceConfig, Pose, SimConfig, resolve_preset
+
+STAGE = "convert"
+PRELOAD = ("stages.convert", "pipeline.sim.mesh", "pipeline.obs.grids", "pipeline.obs.prompt")
+"""Modules the local pool's fork server imports once for all workers."""
+
+
+@dataclass
+class ConvertConfig:
+    """The ``[convert]`` table of a job manifest (see docs/convert.md for every key)."""
+
+    episodes: Path
+    """Dataset dir holding ``{split}/{split}.json.gz`` (R2R) or ``{split}/{split}_{role}.json.gz`` (RxR)."""
+    scenes: Path
+    """Scene root that episode ``scene_id`` paths are relative to (``data/scene_datasets``)."""
+    out: Path
+    dataset: Literal["r2r", "rxr"] = "r2r"
+    splits: list[str] = field(default_factory=lambda: ["train"])
+    roles: list[str] = field(default_factory=lambda: ["guide"])
+    """RxR only: which role files to read."""
+    languages: list[str] = field(default_factory=list)
+    """RxR: keep only these languages (empty: all)."""
+    shards: int = 1
+    """Shards per split (fewer if a split has fewer trajectories)."""
+    actions: Literal["gt", "rederive"] = "gt"
+    write_prompt: bool = True
+    resolutions: list[int] = field(default_factory=lambda: [6, 4, 2])
+    share_paths: bool = True
+    """Render a path shared by several instructions once (when their start pose and actions agree)."""
+    limit: int = 0
+    """Convert only the first N episodes of each split (0: all); the rest are recorded as skipped."""
+    max_steps: int = 500
+    follower_radius: float = 0.0
+    """Re-derivation: waypoint radius of the greedy follower in metres (0: half a forward step)."""
+    color_table: Path | None = None
+    """A colour table TOML (docs/observation.md); default: the built-in table."""
+    hash_scenes: bool = True
+    """Record sha256 of every scene file used in manifest.json (reads each scene once)."""
+    rederive_actions: ActionSpaceConfig = field(default_factory=ActionSpaceConfig)
+    """``actions = "rederive"``: the action space to re-derive for (SOL-Nav: 0.25 m / 15 deg); it replaces
+    the preset's (RxR-CE gt was recorded with 30 deg turns)."""
+    sim: SimConfig = field(default_factory=SimConfig)
+    prompt: PromptConfig = field(default_factory=PromptConfig)
+    parquet: WriterOptions = field(default_factory=WriterOptions)
+
+    def __post_init__(self) -> None:
+        if self.shards < 1:
+            raise PipelineError(f"convert.shards: must be >= 1, got {self.shards}")
+        if not self.splits:
+            raise PipelineError("convert.splits: name at least one split")
+        if len(set(self.splits)) != len(self.splits):
+            raise PipelineError(f"convert.splits: duplicate split in {self.splits}")
+        if self.max_steps < 1:
+            raise PipelineError(f"convert.max_steps: must be >= 1, got {self.max_steps}")
+        if self.limit < 0:
+            raise PipelineError(f"convert.limit: must be >= 0, got {self.limit}")
+        res = set(self.resolutions)
+        if not res or len(res) != len(self.resolutions) or min(res) < 1:
+            raise PipelineError(
+                f"convert.resolutions: expected distinct positive integers, got {self.resolutions}"
+            )
+        missing = sorted(self.prompt.resolutions() - res)
+        if self.write_prompt and missing:
+            raise PipelineError(
+                f"convert.resolutions: the prompt needs grid resolution(s) {missing}; "
+                "add them or change convert.prompt"
+            )
+        # Resolve the camera preset here, so the config printed and stored is the one that runs.
+        sim = resolve_sim(self.sim)
+        if self.actions == "rederive":
+            sim = replace(sim, actions=self.rederive_actions)
+        self.sim = sim
+
+
+# --- planning ----------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Trajectory:
+    """One replay: a start pose and an action sequence (or waypoints to re-derive it), and the
+    instructions (episodes) that share it."""
+
+    split: str
+    key: str
+    scene: str
+    scene_path: Path
+    start_position: tuple[float, float, float]
+    start_yaw: float
+    actions: tuple[int, ...] | None
+    waypoints: tuple[tuple[float, float, float], ...]
+    episodes: tuple[Episode, ...]
+
+    @property
+    def frames_key(self) -> str:
+        return f"{self.split}/{self.key}"
+
+
+@dataclass(frozen=True)
+class ShardTask:
+    out: Path
+    split: str
+    index: int
+    count: int
+    trajectories: tuple[Trajectory, ...]
+    cfg: ConvertConfig
+    config_hash: str
+
+    @property
+    def shard_id(self) -> str:
+        return shard_name(self.split, self.index, self.count).removesuffix(".parquet")
+
+
+def natural_key(s: str) -> tuple[int, int, str]:
+    """Numeric ids in numeric order (``9`` before ``10``), then the rest as text: a stable total order."""
+    return (0, int(s), "") if s.isdigit() else (1, 0, s)
+
+
+def _waypoints(ep: Episode) -> tuple[tuple[float, float, float], ...]:
+    return tuple(ep.reference_path[1:]) + (ep.goals[:1] if ep.goals else ())
+
+
+def _signature(ep: Episode, mode: str) -> tuple:
+    """What must agree for two instructions to share one rendering: scene, start pose (rounded to
+    0.1 mm / 0.1 mrad) and the gt actions (rederive: the waypoints)."""
+    pose = (str(ep.scene_path), tuple(round(v, 4) for v in ep.start_position), round(ep.start_yaw, 4))
+    if mode == "gt":
+        return pose + (ep.gt_actions,)
+    return pose + (tuple(tuple(round(v, 4) for v in p) for p in _waypoints(ep)),)
+
+
+def group_trajectories(
+    episodes: Sequence[Episode], mode: str, share: bool
+) -> tuple[list[Trajectory], dict[str, str]]:
+    """Group by (split, trajectory_id); split a group where start pose or actions disagree.
+
+    Returns the trajectories and, for every episode rendered apart from others on its trajectory id, a
+    note saying why (stored in the manifest).
+    """
+    by_tid: dict[tuple[str, str], list[Episode]] = defaultdict(list)
+    for ep in episodes:
+        by_tid[(ep.split, ep.trajectory_id if share else f"{ep.trajectory_id}~{ep.episode_id}")].append(ep)
+    out: list[Trajectory] = []
+    notes: dict[str, str] = {}
+    for (split, tid), eps in by_tid.items():
+        eps = sorted(eps, key=lambda e: natural_key(e.episode_id))
+        subgroups: dict[tuple, list[Episode]] = {}
+        for ep in eps:
+            subgroups.setdefault(_signature(ep, mode), []).append(ep)
+        what = "scene, start pose or gt actions" if mode == "gt" else "scene, start pose or reference path"
+        first = next(iter(subgroups.values()))[0].episode_id
+        for i, members in enumerate(subgroups.values()):
+            key = tid if i == 0 else f"{tid}~{members[0].episode_id}"
+            if i > 0:
+                for ep in members:
+                    notes[ep.episode_id] = (
+                        f"{what} differ from episode {first} on trajectory {tid}; rendered apart"
+                    )
+            lead = members[0]
+            out.append(
+                Trajectory(
+                    split=split,
+                    key=key,
+                    scene=lead.scene,
+                    scene_path=lead.scene_path,
+                    start_position=lead.start_position,
+                    start_yaw=lead.start_yaw,
+                    actions=lead.gt_actions if mode == "gt" else None,
+                    waypoints=_waypoints(lead),
+                    episodes=tuple(members),
+                )
+            )
+    out.sort(key=lambda t: (t.split, t.scene, natural_key(t.key)))
+    return out, notes
+
+
+def plan_shards(trajs: Sequence[Trajectory], split: str, shards: int) -> list[list[Trajectory]]:
+    """Contiguous, equal-count pieces of the split's sorted trajectories (scenes stay together)."""
+    items = [t for t in trajs if t.split == split]
+    n = min(shards, len(items))
+    return [items[i * len(items) // n : (i + 1) * len(items) // n] for i in range(n)]
+
+
+# --- replay (runs in the workers) --------------------------------------------------------------------
+
+
+class _TrajectoryProblem(Exception):
+    def __init__(self, reason: str, detail: str) -> None:
+        super().__init__(detail)
+        self.reason = reason
+
+
+_SIM_CACHE: dict[str, list[Any]] = {}
+"""config hash -> [simulator, path of the scene it has open]."""
+
+
+def _simulator(sim_cfg: SimConfig) -> Any:
+    """One simulator per worker process, reused across its tasks (scenes are loaded once)."""
+    key = config_hash(sim_cfg)
+    if key not in _SIM_CACHE:
+        from pipeline.sim import make_simulator
+
+        for old, _ in _SIM_CACHE.values():
+            old.close()
+        _SIM_CACHE.clear()
+        _SIM_CACHE[key] = [make_simulator(sim_cfg), None]
+    return _SIM_CACHE[key]
+
+
+def _derive_actions(sim: Any, traj: Trajectory, cfg: ConvertConfig) -> list[int]:
+    """spec/vlnce.md "Re-deriving expert actions", with the follower the demo generator also uses."""
+    from pipeline.sim.follow import follow_waypoints
+
+    if not traj.waypoints:
+        raise _TrajectoryProblem("no_reference_path", "no reference_path or goal to re-derive actions from")
+    radius = cfg.follower_radius or cfg.sim.actions.forward_m / 2.0
+    start = Pose(np.asarray(traj.start_position, dtype=np.float64), traj.start_yaw)
+    actions, _, finished = follow_waypoints(sim, start, traj.waypoints, radius, cfg.max_steps)
+    if not finished:
+        raise _TrajectoryProblem(
+            "rederive_failed", f"follower did not reach the goal within max_steps={cfg.max_steps}"
+        )
+    return [int(a) for a in actions]
+
+
+def _start(sim: Any, traj: Trajectory) -> None:
+    p = np.asarray(traj.start_position, dtype=np.float64)
+    if not sim.is_navigable(p):
+        raise _TrajectoryProblem(
+            "start_not_navigable", f"start position {list(traj.start_position)} is off the navigable area"
+        )
+    try:
+        sim.set_pose(Pose(p, traj.start_yaw))
+    except PipelineError as exc:
+        raise _TrajectoryProblem("start_not_navigable", str(exc)) from None
+
+
+@dataclass
+class _Replay:
+    actions: list[int]
+    frames: list[dict]
+    poses: list[tuple[np.ndarray, float]]
+    final_position: np.ndarray
+    timing: dict[str, float]
+
+
+def _replay(sim: Any, traj: Trajectory, cfg: ConvertConfig, color_table: Any) -> _Replay:
+    from pipeline.obs.grids import extract_grids
+
+    t0 = time.perf_counter()
+    if cfg.actions == "rederive":
+        _start(sim, traj)
+        actions = _derive_actions(sim, traj, cfg)
+    else:
+        assert traj.actions is not None
+        actions = list(traj.actions)
+    if len(actions) > cfg.max_steps:
+        raise _TrajectoryProblem("too_long", f"{len(actions)} actions exceed max_steps={cfg.max_steps}")
+    _start(sim, traj)
+    t1 = time.perf_counter()
+    frames, poses = [], []
+    render_s = grids_s = 0.0
+    for a in actions:
+        pose = sim.get_pose()
+        poses.append((np.asarray(pose.position, dtype=np.float64).copy(), float(pose.yaw)))
+        r0 = time.perf_counter()
+        obs = sim.render()
+        r1 = time.perf_counter()
+        frames.append(
+            extract_grids(obs.rgb, obs.depth, obs.semantic, obs.semantic_table, cfg.resolutions, color_table)
+        )
+        grids_s += time.perf_counter() - r1
+        render_s += r1 - r0
+        if a != Action.STOP:
+            sim.step(Action(a))
+    final = np.asarray(sim.get_pose().position, dtype=np.float64).copy()
+    step_s = time.perf_counter() - t1 - render_s - grids_s
+    timing = {"derive_s": t1 - t0, "render_s": render_s, "grids_s": grids_s, "step_s": step_s}
+    return _Replay(actions, frames, poses, final, timing)
+
+
+def _dedup(points: Sequence[np.ndarray]) -> np.ndarray:
+    out = [points[0]]
+    for p in points[1:]:
+        if np.linalg.norm(p - out[-1]) > 1e-6:
+            out.append(p)
+    return np.asarray(out)
+
+
+def drift(
+    replayed: Sequence[np.ndarray], locations: Sequence[Sequence[float]] | None
+) -> dict[str, Any] | None:
+    """How far the replay strays from gt ``locations``: final-point distance and symmetric Hausdorff
+    distance between the two polylines' points (robust to a different number of points)."""
+    if not locations:
+        return None
+    q = _dedup(list(replayed))
+    r = np.asarray(locations, dtype=np.float64)
+    d = np.linalg.norm(q[:, None, :] - r[None, :, :], axis=-1)
+    return {
+        "final_m": round(float(np.linalg.norm(q[-1] - r[-1])), 4),
+        "hausdorff_m": round(float(max(d.min(axis=1).max(), d.min(axis=0).max())), 4),
+        "points": int(len(q)),
+        "gt_points": int(len(r)),
+    }
+
+
+def _str_list(values: list[np.ndarray]) -> pa.Array:
+    """list<string> from per-row object arrays of equal size (dictionary-encoded on disk)."""
+    flat = np.concatenate([v.ravel() for v in values]) if values else np.array([], dtype=object)
+    offsets = np.arange(len(values) + 1, dtype=np.int32) * (values[0].size if values else 0)
+    return pa.ListArray.from_arrays(pa.array(offsets), pa.array(flat, pa.string()))
+
+
+def _frames_table(traj: Trajectory, rep: _Replay, cfg: ConvertConfig, schema: pa.Schema) -> pa.Table:
+    n = len(rep.frames)
+    cols: dict[str, Any] = {
+        "frames_key": [traj.frames_key] * n,
+        "dataset": [cfg.dataset] * n,
+        "split": [traj.split] * n,
+        "scene": [traj.scene] * n,
+        "step": np.arange(n, dtype=np.int32),
+        "position": pa.FixedSizeListArray.from_arrays(
+            pa.array(np.stack([p for p, _ in rep.poses]).astype(np.float32).ravel()), 3
+        ),
+        "yaw": np.array([y for _, y in rep.poses], dtype=np.float32),
+        "action": np.asarray(rep.actions, dtype=np.int8),
+    }
+    for r in cfg.resolutions:
+        depth = np.stack([f[r].depth for f in rep.frames]).astype(np.float32).ravel()
+        cols[f"depth_{r}"] = pa.FixedSizeListArray.from_arrays(pa.array(depth), r * r)
+        cols[f"semantic_{r}"] = _str_list([f[r].semantic for f in rep.frames])
+        cols[f"color_{r}"] = _str_list([f[r].color for f in rep.frames])
+    return pa.table(cols).cast(schema)
+
+
+_SENTINEL = "\x00instruction\x00"
+
+
+def _samples_table(traj: Trajectory, rep: _Replay, cfg: ConvertConfig) -> tuple[pa.Table, float]:
+    """One row per (instruction, step); the observation part of a prompt is rendered once per step and
+    shared by the instructions on this trajectory (the instruction is substituted verbatim)."""
+    t0 = time.perf_counter()
+    n = len(rep.frames)
+    steps = [frame_steps(t, cfg.prompt) for t in range(n)]
+    templates: list[str | None] = [None] * n
+    if cfg.write_prompt:
+        templates = [render_prompt([rep.frames[s] for s in fs], _SENTINEL, cfg.prompt) for fs in steps]
+    chunks = [action_chunk(rep.actions, t) for t in range(n)]
+    cols: dict[str, list] = defaultdict(list)
+    for ep in traj.episodes:
+        for t in range(n):
+            cols["sample_id"].append(f"{traj.split}/{ep.episode_id}/{t}")
+            cols["episode_id"].append(ep.episode_id)
+            cols["trajectory_id"].append(ep.trajectory_id)
+            cols["instruction_id"].append(ep.instruction_id)
+            cols["language"].append(ep.language)
+            cols["instruction"].append(ep.instruction)
+            tpl = templates[t]
+            cols["prompt"].append(tpl.replace(_SENTINEL, ep.instruction) if tpl is not None else None)
+    rows = len(cols["sample_id"])
+    e = len(traj.episodes)
+    table = pa.table(
+        {
+            "sample_id": cols["sample_id"],
+            "dataset": [cfg.dataset] * rows,
+            "split": [traj.split] * rows,
+            "scene": [traj.scene] * rows,
+            "episode_id": cols["episode_id"],
+            "trajectory_id": cols["trajectory_id"],
+            "instruction_id": cols["instruction_id"],
+            "language": cols["language"],
+            "instruction": cols["instruction"],
+            "step": np.tile(np.arange(n, dtype=np.int32), e),
+            "episode_length": np.full(rows, n, dtype=np.int32),
+            "actions": pa.FixedSizeListArray.from_arrays(
+                pa.array(np.array(chunks * e, dtype=np.int8).ravel()), 4
+            ),
+            "frames_key": [traj.frames_key] * rows,
+            "frame_steps": pa.array(steps * e, pa.list_(pa.int32())),
+            "prompt": pa.array(cols["prompt"], pa.string()),
+            "prompt_style": [cfg.prompt.style] * rows,
+        }
+    )
+    return table.cast(SAMPLES_SCHEMA), time.perf_counter() - t0
+
+
+def _color_table(cfg: ConvertConfig) -> Any:
+    """The configured colour table (None: the default table of :mod:`pipeline.obs.colors`)."""
+    if cfg.color_table is None:
+        return None
+    from pipeline.obs.colors import load_color_table
+
+    return load_color_table(cfg.color_table)
+
+
+def convert_shard(task: ShardTask, tick: Any) -> dict[str, Any]:
+    """Replay one shard's trajectories and publish its frames + samples files, then its record."""
+    cfg = task.cfg
+    cpu0 = time.process_time()
+    entry = _simulator(cfg.sim)
+    sim = entry[0]
+    color_table = _color_table(cfg)
+    name = shard_name(task.split, task.index, task.count)
+    fw = ShardWriter(task.out, f"frames/{name}", frames_schema(cfg.resolutions), cfg.parquet)
+    sw = ShardWriter(task.out, f"samples/{name}", SAMPLES_SCHEMA, cfg.parquet)
+    timing: Counter[str] = Counter()
+    accounting: list[dict[str, Any]] = []
+    frames = 0
+    try:
+        for traj in task.trajectories:
+            if entry[1] != traj.scene_path:
+                t0 = time.perf_counter()
+                sim.open_scene(traj.scene_path)
+                entry[1] = traj.scene_path
+                timing["scene_load_s"] += time.perf_counter() - t0
+            try:
+                rep = _replay(sim, traj, cfg, color_table)
+            except (_TrajectoryProblem, PipelineError) as exc:
+                reason = getattr(exc, "reason", "replay_error")
+                for ep in traj.episodes:
+                    accounting.append(_skip_entry(ep, reason, f"trajectory {traj.frames_key}: {exc}"))
+                tick(len(traj.episodes))
+                continue
+            timing.update(rep.timing)
+            t0 = time.perf_counter()
+            fw.write(_frames_table(traj, rep, cfg, fw.schema))
+            samples, prompt_s = _samples_table(traj, rep, cfg)
+            sw.write(samples)
+            timing["prompt_s"] += prompt_s
+            timing["write_s"] += time.perf_counter() - t0 - prompt_s
+            frames += len(rep.frames)
+            replayed = [p for p, _ in rep.poses] + [rep.final_position]
+            for ep in traj.episodes:
+                accounting.append(
+                    {
+                        "split": ep.split,
+                        "episode_id": ep.episode_id,
+                        "status": "converted",
+                        "shard": name,
+                        "frames_key": traj.frames_key,
+                        "steps": len(rep.actions),
+                        "drift": drift(replayed, ep.gt_locations),
+                    }
+                )
+            tick(len(traj.episodes))
+        t0 = time.perf_counter()
+        infos = [fw.close(), sw.close()]
+        timing["write_s"] += time.perf_counter() - t0
+    except BaseException:
+        fw.abort()
+        sw.abort()
+        raise
+    extra = {"frames": frames, "samples": infos[1].rows, "episodes": accounting}
+    write_record(task.out, task.shard_id, task.config_hash, infos, extra)
+    timing["cpu_s"] = time.process_time() - cpu0
+    return {"shard": task.shard_id, "timing": dict(timing), "frames": frames, "samples": infos[1].rows}
+
+
+def _skip_entry(ep: Episode | Skipped, reason: str, detail: str) -> dict[str, Any]:
+    return {
+        "split": ep.split,
+        "episode_id": ep.episode_id,
+        "status": "skipped",
+        "reason": reason,
+        "detail": detail,
+    }
+
+
+# --- the stage ---------------------------------------------------------------------------------------
+
+
+def _package_version() -> str:
+    try:
+        return version("solnav-pipeline")
+    except PackageNotFoundError:
+        return "unknown"
+
+
+def resolve_sim(sim: SimConfig) -> SimConfig:
+    """Apply the camera preset. A sub-table (camera / agent / actions) that differs from the built-in
+    defaults was set in the manifest and wins over the preset; one left at the defaults takes the
+    preset's values (the config loader does not tell "given" from "default")."""
+    default = SimConfig()
+    explicit = [n for n in ("camera", "agent", "actions") if getattr(sim, n) != getattr(default, n)]
+    return resolve_preset(sim, explicit)
+
+
+def _input_entry(path: Path, kind: str) -> dict[str, Any]:
+    return {"path": str(path), "kind": kind, "bytes": path.stat().st_size, "sha256": sha256_file(path)}
+
+
+def _scene_files(scene_path: Path) -> list[Path]:
+    stem = scene_path.stem
+    return sorted(p for p in scene_path.parent.iterdir() if p.is_file() and p.name.startswith(stem))
+
+
+def _card(cfg: ConvertConfig, splits: list[str], manifest: dict[str, Any]) -> str:
+    counts = manifest["counts"]
+    body = f"""
+SOL-Nav structured-observation corpus converted by `solnav-pipeline` {manifest["package_version"]}
+(`pipeline run convert`, config hash `{manifest["config_hash"][:16]}`).
+
+- `samples`: one row per (instruction, step): instruction, the next four SOL-Nav actions (0 stop,
+  1 turn_left, 2 turn_right, 3 move_forward; padded with stop), the frame steps the prompt shows and the
+  prompt text (style `{cfg.prompt.style}`{"" if cfg.write_prompt else ", not stored: render it from frames"}).
+- `frames`: one row per rendered step: pose, action, and the depth / semantic / colour grids at
+  resolutions {", ".join(f"{r}x{r}" for r in cfg.resolutions)} (row-major; depth in metres,
+  0 = no valid pixel).
+
+Dataset `{cfg.dataset}`, splits {", ".join(splits)}; {counts["converted"]} episodes converted,
+{counts["skipped"]} skipped (reasons in `manifest.json`), {counts["frames"]} frames,
+{counts["samples"]} samples.
+Schema version {manifest["schema_version"]}; the schema is documented in docs/convert.md.
+
+```python
+import datasets
+samples = datasets.load_dataset("<this dir>", "samples")
+frames = datasets.load_dataset("<this dir>", "frames")
+```
+"""
+    return dataset_card(f"SOL-Nav corpus: {cfg.dataset} ({', '.join(splits)})", _card_configs(splits), body)
+
+
+def _card_configs(splits: list[str]) -> dict[str, list[str]]:
+    return {"samples": splits, "frames": splits}
+
+
+class _Progress:
+    """A rich progress bar with episodes/s and ETA, or nothing."""
+
+    def __init__(self, enabled: bool, total: int) -> None:
+        self.bar = None
+        if enabled and total:
+            from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+
+            from pipeline.report import console
+
+            self.bar = Progress(
+                TextColumn("[bold]convert[/]"),
+                BarColumn(),
+                TextColumn("{task.completed}/{task.total} episodes"),
+                TextColumn("{task.fields[rate]}"),
+                TimeElapsedColumn(),
+                TextColumn("ETA"),
+                TimeRemainingColumn(),
+                console=console,
+            )
+            self.task = self.bar.add_task("convert", total=total, rate="")
+            self.bar.start()
+            self.t0 = time.perf_counter()
+            self.done = 0
+
+    def tick(self, n: int) -> None:
+        if self.bar is not None:
+            self.done += n
+            rate = self.done / max(time.perf_counter() - self.t0, 1e-9)
+            self.bar.update(self.task, advance=n, rate=f"{rate:.1f} ep/s")
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.stop()
+
+
+def run(
+    cfg: ConvertConfig,
+    *,
+    progress: bool = True,
+    jobs: int = 1,
+    executor: str = "local",
+    address: str | None = None,
+) -> dict[str, Any]:
+    """Convert (or finish converting) a job; returns a JSON-able summary."""
+    t_start = time.perf_counter()
+    stored = to_dict(cfg)
+    # The output dir is not part of the job's identity; the shard schema version is.
+    chash = config_hash({**{k: v for k, v in stored.items() if k != "out"}, "schema_version": SCHEMA_VERSION})
+    out = Path(cfg.out)
+
+    # Read inputs and plan (deterministic from inputs + config).
+    episodes: list[Episode] = []
+    skipped: list[Skipped] = []
+    files: list[Path] = []
+    for split in cfg.splits:
+        part = read_split(
+            cfg.dataset,
+            cfg.episodes,
+            split,
+            cfg.scenes,
+            roles=cfg.roles,
+            languages=cfg.languages or None,
+            need_actions=cfg.actions == "gt",
+            require_gt=cfg.actions == "gt",
+        )
+        kept = sorted(part.episodes, key=lambda e: natural_key(e.episode_id))
+        if cfg.limit:
+            for ep in kept[cfg.limit :]:
+                skipped.append(Skipped(split, ep.episode_id, "limit", f"beyond convert.limit={cfg.limit}"))
+            kept = kept[: cfg.limit]
+        episodes += kept
+        skipped += part.skipped
+        files += part.files
+    inputs = [_input_entry(p, "gt" if p.name.endswith("_gt.json.gz") else "episodes") for p in files]
+    inputs_hash = hashlib.sha256("".join(i["sha256"] for i in inputs).encode()).hexdigest()
+    trajs, notes = group_trajectories(episodes, cfg.actions, cfg.share_paths)
+    plan: list[ShardTask] = []
+    for split in cfg.splits:
+        pieces = plan_shards(trajs, split, cfg.shards)
+        for i, piece in enumerate(pieces):
+            plan.append(ShardTask(out, split, i, len(pieces), tuple(piece), cfg, chash))
+
+    out.mkdir(parents=True, exist_ok=True)
+    rerun = claim_out_dir(out, STAGE, stored, chash, inputs_hash)
+    removed = remove_temporaries(out)
+    todo = [t for t in plan if load_valid_record(out, t.shard_id, chash) is None]
+    reused = len(plan) - len(todo)
+
+    from pipeline.report import console
+
+    if not todo and rerun and (out / "manifest.json").is_file():
+        manifest = load_manifest_json(out)
+        if manifest.get("config_hash") == chash and manifest.get("inputs_sha256") == inputs_hash:
+            if progress:
+                console.print(
+                    f"[green]convert:[/] {out} is up to date ({len(plan)} shards complete); nothing to do"
+                )
+            return _summary(
+                out,
+                manifest,
+                written=0,
+                reused=reused,
+                seconds=time.perf_counter() - t_start,
+                status="up to date: nothing to do",
+                timing={},
+            )
+    if progress and reused:
+        console.print(
+            f"convert: resuming; {reused} of {len(plan)} shards already complete, "
+            f"{removed} temp files removed"
+        )
+
+    bar = _Progress(progress, sum(len(tr.episodes) for t in todo for tr in t.trajectories))
+    timing: Counter[str] = Counter()
+    t_work = time.perf_counter()
+    try:
+        results = []
+        if todo:
+            results = run_tasks(
+                convert_shard,
+                todo,
+                executor=executor,  # type: ignore[arg-type]
+                jobs=jobs,
+                address=address,
+                on_tick=bar.tick,
+                preload=PRELOAD,
+            )
+    finally:
+        bar.close()
+    work_s = time.perf_counter() - t_work
+    for r in results:
+        timing.update(r["timing"])
+
+    manifest = _build_manifest(cfg, stored, chash, inputs, inputs_hash, plan, skipped, notes, trajs)
+    manifest = {"schema_version": SCHEMA_VERSION, **manifest}
+    splits = sorted({t.split for t in plan}, key=cfg.splits.index)
+    # The card first, the manifest last: a manifest on disk means the whole job is done.
+    write_text_atomic(out / "README.md", _card(cfg, splits, manifest))
+    write_manifest(out, manifest)
+    new_frames = sum(r["frames"] for r in results)
+    timing_out = {k: round(v, 3) for k, v in sorted(timing.items())}
+    timing_out["work_s"] = round(work_s, 3)
+    timing_out["frames_per_s"] = round(new_frames / work_s, 1) if work_s > 0 and new_frames else 0.0
+    status = "converted" if not reused else f"resumed ({reused} shards reused)"
+    return _summary(
+        out,
+        manifest,
+        written=len(todo),
+        reused=reused,
+        seconds=time.perf_counter() - t_start,
+        status=status,
+        timing=timing_out,
+    )
+
+
+def _build_manifest(
+    cfg: ConvertConfig,
+    stored: dict[str, Any],
+    chash: str,
+    inputs: list[dict[str, Any]],
+    inputs_hash: str,
+    plan: list[ShardTask],
+    skipped: list[Skipped],
+    notes: dict[str, str],
+    trajs: list[Trajectory],
+) -> dict[str, Any]:
+    shards: list[dict[str, Any]] = []
+    accounting: list[dict[str, Any]] = [_skip_entry(s, s.reason, s.detail) for s in skipped]
+    frames = samples = 0
+    for t in plan:
+        rec = load_valid_record(cfg.out, t.shard_id, chash, verify_hash=False)
+        if rec is None:
+            raise PipelineError(
+                f"{cfg.out}: shard {t.shard_id} has no valid completion record after conversion"
+            )
+        for f in rec["files"]:
+            shards.append({k: f[k] for k in ("path", "rows", "bytes", "sha256", "row_groups")})
+        frames += rec["frames"]
+        samples += rec["samples"]
+        accounting += rec["episodes"]
+    for a in accounting:
+        if a["episode_id"] in notes:
+            a["note"] = notes[a["episode_id"]]
+    accounting.sort(key=lambda a: (cfg.splits.index(a["split"]), natural_key(a["episode_id"])))
+    if cfg.hash_scenes:
+        scene_paths = sorted({t.scene_path for t in trajs})
+        inputs = inputs + [_input_entry(p, "scene") for s in scene_paths for p in _scene_files(s)]
+    converted = sum(a["status"] == "converted" for a in accounting)
+    reasons = Counter(a["reason"] for a in accounting if a["status"] == "skipped")
+    drifts = [a["drift"]["final_m"] for a in accounting if a.get("drift")]
+    return {
+        "stage": STAGE,
+        "package_version": _package_version(),
+        "config": stored,
+        "config_hash": chash,
+        "inputs_sha256": inputs_hash,
+        "inputs": inputs,
+        "shards": shards,
+        "counts": {
+            "episodes": len(accounting),
+            "converted": converted,
+            "skipped": len(accounting) - converted,
+            "skipped_by_reason": dict(sorted(reasons.items())),
+            "trajectories": len({a["frames_key"] for a in accounting if a["status"] == "converted"}),
+            "frames": frames,
+            "samples": samples,
+        },
+        "drift": {
+            "episodes": len(drifts),
+            "final_m_mean": round(float(np.mean(drifts)), 4) if drifts else None,
+            "final_m_max": round(float(np.max(drifts)), 4) if drifts else None,
+        },
+        "episodes": accounting,
+    }
+
+
+def _summary(
+    out: Path,
+    manifest: dict[str, Any],
+    *,
+    written: int,
+    reused: int,
+    seconds: float,
+    status: str,
+    timing: dict,
+) -> dict[str, Any]:
+    counts = manifest["counts"]
+    frame_bytes = sum(s["bytes"] for s in manifest["shards"] if s["path"].startswith("frames/"))
+    sample_bytes = sum(s["bytes"] for s in manifest["shards"] if s["path"].startswith("samples/"))
+    n = max(counts["samples"], 1)
+    return {
+        "out": str(out),
+        "status": status,
+        "episodes": counts["episodes"],
+        "converted": counts["converted"],
+        "skipped": counts["skipped"],
+        "skipped_by_reason": counts["skipped_by_reason"],
+        "trajectories": counts["trajectories"],
+        "frames": counts["frames"],
+        "samples": counts["samples"],
+        "shards_written": written,
+        "shards_reused": reused,
+        "bytes_frames": frame_bytes,
+        "bytes_samples": sample_bytes,
+        "bytes_per_sample": round((frame_bytes + sample_bytes) / n, 1),
+        "drift_final_m_mean": manifest["drift"]["final_m_mean"],
+        "seconds": round(seconds, 3),
+        "timing": timing,
+        "config_hash": manifest["config_hash"],
+        "manifest": str(out / "manifest.json"),
+    }
