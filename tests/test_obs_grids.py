@@ -230,3 +230,43 @@ def test_word_and_byte_kernel_paths_agree() -> None:
     assert _words(rgb).size == rgb.size // 4 and _words(shifted).size == 0
     assert extract_grids(rgb, depth, sem, table) == extract_grids(shifted, depth, sem, table)
     assert_same(shifted, depth, sem, table)
+
+
+@pytest.mark.filterwarnings("ignore:invalid value encountered in cast:RuntimeWarning")  # signalling NaNs
+def test_depth_validity_on_float32_bit_pattern_edges() -> None:
+    """The kernel tests 0 < d < inf on the float32 bits: denormals and FLT_MAX count, -0.0, inf, and
+    NaNs of either sign do not (the reference uses isfinite and > 0 on the float64 values)."""
+    valid = [0x00000001, 0x007FFFFF, 0x7F7FFFFF, 0x3F800000]  # denormals, FLT_MAX, 1.0
+    invalid = [0x00000000, 0x80000000, 0x7F800000, 0xFF800000, 0x7F800001, 0x7FFFFFFF, 0xFFC00000, 0x80000001]
+    edges = np.array(valid + invalid, dtype=np.uint32)  # invalid: +-0, +-inf, NaNs, a negative denormal
+    rng = np.random.default_rng(7)
+    h, w = 24, 36
+    bits = edges[rng.integers(0, edges.size, size=(h, w))]
+    depth = bits.view(np.float32)
+    rgb = rng.integers(0, 256, size=(h, w, 3), dtype=np.uint8)
+    sem = np.zeros((h, w), dtype=np.int32)
+    frame = assert_same(rgb, depth, sem, resolutions=(6, 4, 2, 1))
+    assert frame[1].depth[0, 0] > 1.0  # FLT_MAX pixels are valid, so the mean exceeds 1 m
+    flat = np.zeros((h, w), dtype=np.float32)
+    flat[:, :] = np.array([0x00000001], dtype=np.uint32).view(np.float32)[0]
+    assert extract_grids(rgb, flat, sem, MPCAT40, (2,))[2].depth[0, 0] > 0  # denormal depths count
+
+
+@pytest.mark.parametrize("dtype", [np.int32, np.int64, np.uint8])
+def test_category_runs_crossed_by_boundaries(dtype) -> None:
+    """Rows whose cell runs hold several constant stretches (box edges inside a cell, stretches that
+    end exactly on a cell boundary, one-pixel stretches, out-of-table ids), on a 12-cell refinement."""
+    h, w = 48, 60  # refinement columns are 5 pixels wide
+    sem = np.full((h, w), 1, dtype=np.int64)
+    sem[:, 3:17] = 7  # starts inside cell 0, ends inside cell 3
+    sem[:, 20:25] = 50  # exactly refinement column 4, out of the table
+    sem[::2, 31] = 4  # one-pixel stretches on even rows
+    sem[10:30, 40:58] = 9
+    sem[10:30, 44] = 255  # out of the table for uint8 as well
+    rng = np.random.default_rng(3)
+    rgb = rng.integers(0, 256, size=(h, w, 3), dtype=np.uint8)
+    depth = realistic_depth(rng, (h, w), 0.1)
+    frame = assert_same(rgb, depth, sem.astype(dtype))
+    assert frame[6].semantic[0, 1] == MPCAT40[7]  # columns 10..19: id 7 on 10..16 (7 px), 1 on 17..19
+    assert frame[6].semantic[2, 4] == MPCAT40[9]  # rows 16..23, columns 40..49: 9 (72 px) vs 255 (8 px)
+    assert frame[2].semantic[0, 0] == MPCAT40[7]  # rows 0..23, columns 0..29: 7 (336 px) vs 1 (264 px)

@@ -26,8 +26,8 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import tomllib
 
+from pipeline.compat import tomllib
 from pipeline.errors import PipelineError
 
 DEFAULT_TABLE_FILE = "colors_default.toml"

@@ -110,7 +110,7 @@ def _check_inputs(
         raise PipelineError(f"depth: expected float32 {h}x{w} (metres), got {_describe(depth)}")
     if (
         not isinstance(semantic, np.ndarray)
-        or not np.issubdtype(semantic.dtype, np.integer)
+        or semantic.dtype.kind not in "iu"  # signed / unsigned integers (np.issubdtype is 8x slower)
         or semantic.shape != (h, w)
     ):
         raise PipelineError(f"semantic: expected integer {h}x{w} category ids, got {_describe(semantic)}")
@@ -200,14 +200,14 @@ def extract_grids(
         rgb, _words(rgb), depth, semantic, ct.lut, rowbin, colstart, big, len(table), len(ct.names),
         res_arr, dmean, scode, ccode,
     )  # fmt: skip
-    sem_names, col_names = _name_arrays(table), _name_arrays(ct.names)
+    # One fancy index per field; every grid gets non-overlapping views (scode == len(table) indexes the
+    # trailing 'unknown' of the semantic names).
+    sem, col = _name_arrays(table)[scode], _name_arrays(ct.names)[ccode]
     frame: Frame = {}
     o = 0
     for n in res:
         sl = slice(o, o + n * n)
-        frame[n] = Grid._unchecked(
-            dmean[sl].reshape(n, n), sem_names[scode[sl]].reshape(n, n), col_names[ccode[sl]].reshape(n, n)
-        )  # scode == len(table) indexes the trailing 'unknown' of sem_names
+        frame[n] = Grid._unchecked(dmean[sl].reshape(n, n), sem[sl].reshape(n, n), col[sl].reshape(n, n))
         o += n * n
     return frame
 
@@ -218,9 +218,10 @@ _NO_WORDS = np.empty(0, dtype=np.uint32)
 def _words(rgb: np.ndarray) -> np.ndarray:
     """The RGB bytes as little-endian uint32 words for the kernel's 4-pixel path, or an empty array
     (byte path) when W is not a multiple of 4, the buffer is not 4-byte aligned or the host is big-endian."""
-    if rgb.shape[1] % 4 or rgb.ctypes.data % 4 or sys.byteorder != "little":
+    if rgb.shape[1] % 4 or sys.byteorder != "little":
         return _NO_WORDS
-    return rgb.reshape(-1).view(np.uint32)
+    words = rgb.reshape(-1).view(np.uint32)
+    return words if words.flags.aligned else _NO_WORDS  # (cheaper than reading rgb.ctypes.data)
 
 
 @functools.lru_cache(maxsize=64)
