@@ -32,9 +32,8 @@ def demo_overrides(demo_root: Path, out: Path) -> list[str]:
 @pytest.fixture(scope="session")
 def demo_convert(demo_root: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
     """The demo converted with the manifest's settings (mesh backend, sparse mode): an output dir."""
-    from stages.convert import ConvertConfig, run
-
     from pipeline.config import load_stage_config
+    from stages.convert import ConvertConfig, run
 
     out = tmp_path_factory.mktemp("convert")
     cfg = load_stage_config(DEMO_MANIFEST, "convert", ConvertConfig, demo_overrides(demo_root, out))

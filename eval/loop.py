@@ -1,0 +1,161 @@
+"""The closed loop of one episode: observe, prompt, predict a chunk, execute it with a strategy.
+
+Observation and prompt go through the same functions as convert (``Simulator.render`` in the configured
+render mode -> :func:`pipeline.obs.grids.extract_grids` -> :func:`pipeline.obs.prompt.render_prompt` over
+the frames :func:`pipeline.obs.prompt.frame_steps` names), so the prompt at step t of a pose sequence is
+the text training saw at step t of the same poses.
+
+Strategies (``chunk`` = the 4 actions predicted from the observation at step t, ``A_t``):
+
+- ``first``: replan every step, execute ``A_t[0]``;
+- ``chunk``: execute all of ``A_t`` (up to a STOP), then predict again;
+- ``chain``: the paper's look-ahead chaining (supplement, "Action Chaining"): step 0 executes ``A_0[0]``,
+  step t >= 1 executes ``A_{t-1}[1]``, the second action of the chunk predicted from the previous
+  observation; the model still runs on every observation.
+
+An episode ends at STOP (counted as a step) or after ``max_steps`` actions (a timeout, never a success).
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+import numpy as np
+
+from eval.policies import Policy
+from pipeline.episodes import Episode
+from pipeline.errors import PipelineError
+from pipeline.obs.actions import Action, to_action
+from pipeline.obs.colors import ColorTable
+from pipeline.obs.grids import Frame, extract_grids
+from pipeline.obs.prompt import PromptConfig, frame_steps, render_prompt
+from pipeline.sim.base import Pose, Simulator
+
+Strategy = Literal["first", "chunk", "chain"]
+STRATEGIES = ("first", "chunk", "chain")
+
+
+@dataclass
+class EpisodeTrace:
+    """What happened in one episode. ``positions``/``headings`` hold p_0..p_T (one per executed action,
+    STOP included), ``actions`` the T executed SOL-Nav ids."""
+
+    positions: list[list[float]]
+    headings: list[float]
+    actions: list[int]
+    stop_called: bool
+    collisions: int
+    queries: int
+    timings: dict[str, list[float]] = field(default_factory=dict)
+    """Seconds per step: ``render`` (simulator RGB / depth / semantic), ``sop`` (grid extraction +
+    prompt), ``model`` (policy forward)."""
+    frames: list[Frame] | None = None
+    prompts: list[str] | None = None
+    """Only with ``record=True``: every step's frame, and every step's prompt (also for steps where the
+    strategy did not query the policy)."""
+
+
+def run_episode(
+    sim: Simulator,
+    episode: Episode,
+    policy: Policy,
+    prompt_cfg: PromptConfig,
+    *,
+    strategy: Strategy = "first",
+    max_steps: int = 500,
+    resolutions: Sequence[int] = (6, 4, 2),
+    color_table: ColorTable | None = None,
+    record: bool = False,
+) -> EpisodeTrace:
+    """Drive ``policy`` through ``episode`` in ``sim`` (the episode's scene already open)."""
+    if strategy not in STRATEGIES:
+        raise PipelineError(f"eval.strategy: expected one of {', '.join(STRATEGIES)}, got {strategy!r}")
+    if max_steps < 1:
+        raise PipelineError(f"eval.max_steps: expected >= 1, got {max_steps}")
+    sim.set_pose(Pose(np.asarray(episode.start_position, dtype=np.float64), float(episode.start_yaw)))
+    observe = policy.needs_prompt or record
+    policy.reset(episode)
+    pose = sim.get_pose()
+    trace = EpisodeTrace(
+        positions=[[float(v) for v in pose.position]],
+        headings=[float(pose.yaw)],
+        actions=[],
+        stop_called=False,
+        collisions=0,
+        queries=0,
+        timings={"render": [], "sop": [], "model": []},
+        frames=[] if record else None,
+        prompts=[] if record else None,
+    )
+    frames: list[Frame] = []
+    pending: list[int] = []
+    previous: list[int] | None = None
+    for t in range(max_steps):
+        query = strategy != "chunk" or not pending
+        prompt = None
+        if observe:
+            t0 = time.perf_counter()
+            obs = sim.render()
+            t1 = time.perf_counter()
+            frames.append(
+                extract_grids(obs.rgb, obs.depth, obs.semantic, obs.semantic_table, resolutions, color_table)
+            )
+            if query or record:
+                prompt = render_prompt(
+                    [frames[s] for s in frame_steps(t, prompt_cfg)], episode.instruction, prompt_cfg
+                )
+            trace.timings["render"].append(t1 - t0)
+            trace.timings["sop"].append(time.perf_counter() - t1)
+            if record:
+                trace.frames.append(frames[-1])  # type: ignore[union-attr]
+                trace.prompts.append(prompt)  # type: ignore[union-attr, arg-type]
+        if query:
+            t0 = time.perf_counter()
+            chunk = [int(to_action(a, k)) for k, a in enumerate(policy.predict(t, prompt))]
+            trace.timings["model"].append(time.perf_counter() - t0)
+            trace.queries += 1
+            if len(chunk) < 2:
+                raise PipelineError(f"policy {policy.name}: expected a chunk of 4 actions, got {chunk}")
+        if strategy == "first":
+            action = chunk[0]
+        elif strategy == "chunk":
+            if query:
+                pending = list(chunk)
+            action = pending.pop(0)
+        else:
+            action = chunk[0] if previous is None else previous[1]
+            previous = chunk
+        trace.actions.append(action)
+        if action == Action.STOP:
+            trace.stop_called = True
+        elif sim.step(Action(action)):
+            trace.collisions += 1
+        pose = sim.get_pose()
+        trace.positions.append([float(v) for v in pose.position])
+        trace.headings.append(float(pose.yaw))
+        if trace.stop_called:
+            break
+    return trace
+
+
+def goal_distances(
+    sim: Simulator, positions: Sequence[Sequence[float]], goal: Sequence[float]
+) -> list[float]:
+    """Geodesic distance to the goal of every position; consecutive repeats (turns) are asked once."""
+    g = np.asarray(goal, dtype=np.float64)
+    out: list[float] = []
+    last: Sequence[float] | None = None
+    for p in positions:
+        if last is None or list(p) != list(last):
+            d = float(sim.geodesic_distance(np.asarray(p, dtype=np.float64), g))
+            last = p
+        out.append(d)
+    return out
+
+
+def median_timings(timings: dict[str, list[float]]) -> dict[str, Any]:
+    """Median seconds per step of each timed part (``None`` for a part that never ran)."""
+    return {k: (float(np.median(v)) if v else None) for k, v in timings.items()}

@@ -1,0 +1,194 @@
+"""VLN-CE episode metrics: NE, SR, OS, SPL, path length, nDTW, SDTW (``spec/vlnce.md``).
+
+Definitions follow habitat-lab v0.1.7 (``habitat/tasks/nav/nav.py``: Success, SPL, DistanceToGoal) and
+VLN-CE (``habitat_extensions/measures.py``: PathLength, OracleSuccess, NDTW, SDTW):
+
+- positions ``p_0 .. p_T`` (``p_0`` the start, one per executed action, STOP included), goal distances
+  ``geo(p_t, g)`` from the simulator (``inf`` where the goal is unreachable);
+- NE = ``geo(p_T, g)``; success = STOP called **and** NE ``< 3.0`` (strict; a timeout never succeeds);
+- OS = any ``geo(p_t, g) < 3.0`` over t = 0..T, no STOP needed;
+- PL = sum of Euclidean steps; SPL = success * d0 / max(d0, PL) with d0 = ``geo(p_0, g)``;
+- nDTW = exp(-DTW(Q, R) / (len(R) * 3.0)), Q = positions with consecutive duplicates dropped, R = the gt
+  ``locations``; SDTW = success * nDTW.
+
+One deliberate difference from VLN-CE: VLN-CE's NDTW measure starts Q at the position after the first
+action (its ``reset_metric`` records nothing); here Q starts at ``p_0``. The two agree whenever the
+first action is a turn or the start lies on R, which holds for every gt path.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable, Mapping, Sequence
+from typing import Any, Literal
+
+import numba
+import numpy as np
+from scipy.spatial.distance import cdist
+
+from pipeline.errors import PipelineError
+
+SUCCESS_DISTANCE = 3.0
+DtwMethod = Literal["exact", "fastdtw"]
+
+METRIC_KEYS = ("ne", "success", "oracle_success", "spl", "path_length", "ndtw", "sdtw", "steps")
+"""Per-episode metric columns, in the order the tables print them."""
+
+
+def _as_points(points: Sequence[Sequence[float]] | np.ndarray, name: str) -> np.ndarray:
+    arr = np.asarray(points, dtype=np.float64)
+    if arr.ndim != 2 or arr.shape[1] != 3 or len(arr) == 0:
+        raise PipelineError(f"{name}: expected a non-empty list of [x, y, z] points, got shape {arr.shape}")
+    return arr
+
+
+def dedupe_consecutive(points: Sequence[Sequence[float]] | np.ndarray) -> np.ndarray:
+    """Drop points equal to their predecessor (turns and STOP add no location), as VLN-CE's gt does."""
+    arr = _as_points(points, "positions")
+    keep = np.ones(len(arr), dtype=bool)
+    keep[1:] = np.any(arr[1:] != arr[:-1], axis=1)
+    return arr[keep]
+
+
+def path_length(points: Sequence[Sequence[float]] | np.ndarray) -> float:
+    """Sum of Euclidean distances between consecutive positions (VLN-CE PathLength)."""
+    arr = _as_points(points, "positions")
+    return float(np.linalg.norm(np.diff(arr, axis=0), axis=1).sum())
+
+
+@numba.njit(cache=True)
+def _dtw_dp(cost: np.ndarray) -> float:  # pragma: no cover - compiled
+    # Exact DTW over a precomputed cost matrix. Hand-written because the only DTW installed (fastdtw) is
+    # pure Python and O(nm) Python steps per episode; this is the same recurrence, compiled.
+    n, m = cost.shape
+    acc = np.full((n + 1, m + 1), np.inf)
+    acc[0, 0] = 0.0
+    for i in range(1, n + 1):
+        for j in range(1, m + 1):
+            best = acc[i - 1, j]
+            if acc[i, j - 1] < best:
+                best = acc[i, j - 1]
+            if acc[i - 1, j - 1] < best:
+                best = acc[i - 1, j - 1]
+            acc[i, j] = cost[i - 1, j - 1] + best
+    return acc[n, m]
+
+
+def dtw_distance(
+    query: Sequence[Sequence[float]] | np.ndarray,
+    reference: Sequence[Sequence[float]] | np.ndarray,
+    method: DtwMethod = "exact",
+) -> float:
+    """DTW distance with Euclidean point cost: ``exact`` (default) or ``fastdtw`` (VLN-CE's approximation)."""
+    q = _as_points(query, "query")
+    r = _as_points(reference, "reference")
+    if method == "exact":
+        return float(_dtw_dp(cdist(q, r)))
+    if method == "fastdtw":
+        from fastdtw import fastdtw
+
+        return float(fastdtw(q, r, dist=lambda a, b: float(np.linalg.norm(a - b)))[0])
+    raise PipelineError(f"eval.dtw: expected 'exact' or 'fastdtw', got {method!r}")
+
+
+def ndtw(
+    query: Sequence[Sequence[float]] | np.ndarray,
+    reference: Sequence[Sequence[float]] | np.ndarray,
+    success_distance: float = SUCCESS_DISTANCE,
+    method: DtwMethod = "exact",
+) -> float:
+    """Normalised DTW (Ilharco et al. 2019) of the agent path (deduplicated) against the gt locations."""
+    q = dedupe_consecutive(query)
+    r = _as_points(reference, "reference")
+    return float(math.exp(-dtw_distance(q, r, method) / (len(r) * success_distance)))
+
+
+def episode_metrics(
+    positions: Sequence[Sequence[float]] | np.ndarray,
+    goal_distances: Sequence[float],
+    stop_called: bool,
+    gt_locations: Sequence[Sequence[float]] | None,
+    success_distance: float = SUCCESS_DISTANCE,
+    dtw: DtwMethod = "exact",
+) -> dict[str, Any]:
+    """All metrics of one episode from its positions ``p_0..p_T`` and their geodesic goal distances.
+
+    ``steps`` is T, the number of executed actions (STOP counts). ``ndtw`` / ``sdtw`` are ``None``
+    without gt locations.
+    """
+    pos = _as_points(positions, "positions")
+    dist = np.asarray(goal_distances, dtype=np.float64)
+    if dist.shape != (len(pos),):
+        raise PipelineError(
+            f"goal_distances: expected {len(pos)} values (one per position), got {dist.shape}"
+        )
+    ne = float(dist[-1])
+    d0 = float(dist[0])
+    success = bool(stop_called) and ne < success_distance
+    oracle_success = bool(np.any(dist < success_distance))
+    pl = path_length(pos)
+    # habitat-lab divides by max(d0, PL); with both zero (start inside the goal, STOP at once) it would
+    # divide by zero, and a perfect episode scores 1.
+    spl = (d0 / max(d0, pl) if max(d0, pl) > 0 else 1.0) if success else 0.0
+    out: dict[str, Any] = {
+        "ne": ne,
+        "success": float(success),
+        "oracle_success": float(oracle_success),
+        "spl": float(spl),
+        "path_length": pl,
+        "ndtw": None,
+        "sdtw": None,
+        "steps": len(pos) - 1,
+        "d0": d0,
+    }
+    if gt_locations is not None and len(gt_locations) > 0:
+        value = ndtw(pos, gt_locations, success_distance, dtw)
+        out["ndtw"] = value
+        out["sdtw"] = float(success) * value
+    return out
+
+
+def summarize(rows: Iterable[Mapping[str, Any]]) -> dict[str, Any]:
+    """Plain means over episodes (VLN-CE's aggregation). NE is averaged over episodes whose final
+    position reaches the goal at all; ``unreachable`` counts the others (their NE is ``inf``)."""
+    rows = [r for r in rows if r.get("ne") is not None]
+    out: dict[str, Any] = {"episodes": len(rows)}
+    if not rows:
+        return out
+    ne = np.array([r["ne"] for r in rows], dtype=np.float64)
+    finite = np.isfinite(ne)
+    out["ne"] = float(ne[finite].mean()) if finite.any() else math.inf
+    out["unreachable"] = int((~finite).sum())
+    for key in ("success", "oracle_success", "spl", "path_length", "steps"):
+        out[key] = float(np.mean([r[key] for r in rows]))
+    for key in ("ndtw", "sdtw"):
+        vals = [r[key] for r in rows if r.get(key) is not None]
+        out[key] = float(np.mean(vals)) if vals else None
+    return out
+
+
+_TABLE_COLUMNS = (
+    ("NE", "ne", 1.0, "{:.2f}"),
+    ("OS", "oracle_success", 100.0, "{:.1f}"),
+    ("SR", "success", 100.0, "{:.1f}"),
+    ("SPL", "spl", 100.0, "{:.1f}"),
+    ("PL", "path_length", 1.0, "{:.2f}"),
+    ("nDTW", "ndtw", 100.0, "{:.1f}"),
+    ("SDTW", "sdtw", 100.0, "{:.1f}"),
+    ("steps", "steps", 1.0, "{:.1f}"),
+    ("episodes", "episodes", 1.0, "{:.0f}"),
+)
+
+
+def metrics_table(summaries: Mapping[str, Mapping[str, Any]]) -> str:
+    """Markdown table, one row per policy: NE / PL in metres, the rates in percent (as papers print)."""
+    head = "| policy | " + " | ".join(c[0] for c in _TABLE_COLUMNS) + " |"
+    sep = "|---|" + "|".join("---:" for _ in _TABLE_COLUMNS) + "|"
+    lines = [head, sep]
+    for name, s in summaries.items():
+        cells = []
+        for _, key, scale, fmt in _TABLE_COLUMNS:
+            v = s.get(key)
+            cells.append("-" if v is None else fmt.format(v * scale))
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"

@@ -1,0 +1,172 @@
+"""Policies the closed loop can drive: a trained checkpoint and three reference baselines.
+
+Every policy answers a 4-action chunk (SOL-Nav ids) per query; the execution strategy in
+:mod:`eval.loop` decides which of those actions run. ``oracle`` replays the gt actions so that, under
+every strategy, the executed sequence is exactly the gt one: it checks the harness (simulator, metrics,
+strategies), not a model.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import zlib
+from pathlib import Path
+from typing import Protocol
+
+import numpy as np
+
+from pipeline.episodes import Episode
+from pipeline.errors import PipelineError
+from pipeline.obs.actions import CHUNK_SIZE, NUM_ACTIONS, Action, action_chunk
+from pipeline.obs.prompt import PromptConfig
+
+POLICIES = ("checkpoint", "oracle", "random", "forward")
+
+RANDOM_PROBS = (0.02, 0.15, 0.15, 0.68)
+"""stop / left / right / forward: VLN-CE's RandomAgent (``vlnce_baselines/nonlearning_agents.py``) samples
+the R2R-CE train action distribution, 2% stop, 68% forward, 15% each turn."""
+
+FORWARD_STEPS = 37
+"""VLN-CE's HandcraftedAgent walks 37 forward steps (the average train trajectory) after a random turn;
+``forward`` keeps the start heading, so it is deterministic."""
+
+
+class Policy(Protocol):
+    name: str
+    needs_prompt: bool
+    """Whether :meth:`predict` reads the prompt (the loop skips rendering for policies that do not)."""
+
+    def reset(self, episode: Episode) -> None: ...
+
+    def predict(self, t: int, prompt: str | None) -> list[int]:
+        """The chunk for step ``t`` (4 SOL-Nav ids)."""
+
+
+class OraclePolicy:
+    """Replays the episode's gt actions: the chunk at step t is ``gt[t:t+4]`` stop-padded."""
+
+    name = "oracle"
+    needs_prompt = False
+
+    def __init__(self) -> None:
+        self._actions: tuple[int, ...] = ()
+
+    def reset(self, episode: Episode) -> None:
+        if not episode.gt_actions:
+            raise PipelineError(
+                f"episode {episode.episode_id}: the oracle policy needs gt actions (none in the split)"
+            )
+        self._actions = episode.gt_actions
+
+    def predict(self, t: int, prompt: str | None) -> list[int]:
+        if t >= len(self._actions):
+            return [int(Action.STOP)] * CHUNK_SIZE
+        return action_chunk(self._actions, t)
+
+
+class RandomPolicy:
+    """Samples each action from a fixed distribution; seeded per episode so that the result of an
+    episode does not depend on which worker ran it or in which order (resume gives the same summary)."""
+
+    name = "random"
+    needs_prompt = False
+
+    def __init__(self, seed: int, probs: tuple[float, ...] = RANDOM_PROBS) -> None:
+        p = np.asarray(probs, dtype=np.float64)
+        if p.shape != (NUM_ACTIONS,) or np.any(p < 0) or p.sum() <= 0:
+            raise PipelineError(
+                f"eval.random_probs: expected {NUM_ACTIONS} non-negative weights, got {probs!r}"
+            )
+        self._p = p / p.sum()
+        self._seed = seed
+        self._rng = np.random.default_rng(seed)
+
+    def reset(self, episode: Episode) -> None:
+        self._rng = np.random.default_rng([self._seed, zlib.crc32(episode.episode_id.encode())])
+
+    def predict(self, t: int, prompt: str | None) -> list[int]:
+        return [int(a) for a in self._rng.choice(NUM_ACTIONS, size=CHUNK_SIZE, p=self._p)]
+
+
+class ForwardPolicy:
+    """Moves forward ``steps`` times, then stops."""
+
+    name = "forward"
+    needs_prompt = False
+
+    def __init__(self, steps: int = FORWARD_STEPS) -> None:
+        if steps < 0:
+            raise PipelineError(f"eval.forward_steps: expected >= 0, got {steps}")
+        self._seq = [int(Action.MOVE_FORWARD)] * steps + [int(Action.STOP)]
+
+    def reset(self, episode: Episode) -> None:
+        return None
+
+    def predict(self, t: int, prompt: str | None) -> list[int]:
+        return action_chunk(self._seq, min(t, len(self._seq) - 1))
+
+
+class CheckpointPolicy:
+    """A trained model (a train output dir), queried with the prompt of the current step."""
+
+    name = "checkpoint"
+    needs_prompt = True
+
+    def __init__(self, checkpoint: Path) -> None:
+        if not Path(checkpoint).exists():
+            raise PipelineError(
+                f"eval.checkpoint: {checkpoint}: not found (train first, or point at a train output dir)"
+            )
+        from train.predict import Predictor
+
+        self.predictor = Predictor.from_pretrained(checkpoint)
+        self.checkpoint = Path(checkpoint)
+
+    @property
+    def prompt_config(self) -> PromptConfig:
+        return self.predictor.prompt_config
+
+    def reset(self, episode: Episode) -> None:
+        return None
+
+    def predict(self, t: int, prompt: str | None) -> list[int]:
+        if prompt is None:
+            raise PipelineError("checkpoint policy: no prompt rendered for this step")
+        chunks, _ = self.predictor.predict([prompt])
+        return [int(a) for a in np.asarray(chunks)[0]]
+
+
+def check_prompt_config(
+    requested: PromptConfig | None, trained: PromptConfig, checkpoint: Path
+) -> PromptConfig:
+    """The prompt config to evaluate with: the checkpoint's; a requested one must equal it, since a model
+    scored on prompts it was not trained on measures something else."""
+    if requested is None or requested == trained:
+        return trained
+    diff = [
+        f"{f.name}={getattr(requested, f.name)!r} (trained {getattr(trained, f.name)!r})"
+        for f in dataclasses.fields(PromptConfig)
+        if getattr(requested, f.name) != getattr(trained, f.name)
+    ]
+    raise PipelineError(
+        f"eval.prompt: differs from the prompt config checkpoint {checkpoint} was trained with: "
+        + ", ".join(diff)
+        + " (remove [eval.prompt] to use the checkpoint's)"
+    )
+
+
+def make_policy(
+    name: str, *, checkpoint: Path | None, seed: int, forward_steps: int, random_probs: tuple[float, ...]
+) -> Policy:
+    """Build a policy by name (``eval.policies`` entries)."""
+    if name == "oracle":
+        return OraclePolicy()
+    if name == "random":
+        return RandomPolicy(seed, random_probs)
+    if name == "forward":
+        return ForwardPolicy(forward_steps)
+    if name == "checkpoint":
+        if checkpoint is None:
+            raise PipelineError("eval.checkpoint: required for policy 'checkpoint' (a train output dir)")
+        return CheckpointPolicy(checkpoint)
+    raise PipelineError(f"eval.policies: unknown policy {name!r} (known: {', '.join(POLICIES)})")

@@ -1,0 +1,589 @@
+"""``pipeline run eval``: closed-loop evaluation of one or more policies on one split.
+
+Layout of ``out`` (one directory per policy, so baselines sit beside the checkpoint)::
+
+    {out}/summary.json           every policy's summary + the metrics table
+    {out}/metrics.md             the table (markdown)
+    {out}/{policy}/config.json   the config this directory is bound to (a different one is refused)
+    {out}/{policy}/episodes/{id}.json   one record per finished episode (written atomically: resume unit)
+    {out}/{policy}/episodes.parquet     per-episode rows
+    {out}/{policy}/summary.json         metrics over the selected episodes, skips with reasons
+    {out}/{policy}/predictions_r2r.json | predictions_rxr.jsonl   leaderboard formats
+    {out}/{policy}/maps/{id}.png        top-down maps (first ``maps`` episodes + ``map_episodes``)
+
+A rerun evaluates only episodes without a record, so a killed eval resumes and ends with the same
+summary. Every episode is independent (the random policy is seeded per episode), so the result does not
+depend on ``jobs`` or on the executor.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import re
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+import pyarrow as pa
+
+from eval.loop import goal_distances, median_timings, run_episode
+from eval.metrics import METRIC_KEYS, episode_metrics, metrics_table, summarize
+from eval.policies import POLICIES, CheckpointPolicy, Policy, check_prompt_config, make_policy
+from pipeline.config import config_hash, to_dict
+from pipeline.episodes import Episode, episode_files, read_split
+from pipeline.errors import PipelineError
+from pipeline.obs.prompt import PromptConfig
+from pipeline.shards import WriterOptions, claim_out_dir, write_json_atomic, write_shard, write_text_atomic
+from pipeline.sim.base import SimConfig
+from stages.convert import resolve_sim
+
+
+@dataclass
+class EvalConfig:
+    """The ``[eval]`` table."""
+
+    dataset: Literal["r2r", "rxr"] = "r2r"
+    episodes: Path = field(default_factory=lambda: Path("data/demo/datasets/R2R_VLNCE_synthetic"))
+    scenes: Path = field(default_factory=lambda: Path("data/demo/scene_datasets"))
+    split: str = "val_unseen"
+    roles: list[str] = field(default_factory=lambda: ["guide"])
+    """RxR only; evaluation uses the guide role."""
+    languages: list[str] = field(default_factory=list)
+    """RxR only; empty = all."""
+    out: Path = field(default_factory=lambda: Path("out/demo/eval"))
+    policies: list[str] = field(default_factory=lambda: ["checkpoint"])
+    """Any of checkpoint, oracle, random, forward; each gets its own directory and table row."""
+    checkpoint: Path | None = None
+    """A train output dir (policy ``checkpoint``)."""
+    strategy: Literal["first", "chunk", "chain"] = "first"
+    max_steps: int = 500
+    success_distance: float = 3.0
+    dtw: Literal["exact", "fastdtw"] = "exact"
+    resolutions: list[int] = field(default_factory=lambda: [6, 4, 2])
+    """Grid resolutions extracted per step; keep them equal to convert's so grids match training."""
+    color_table: Path | None = None
+    """A colour table TOML (as convert's); default the shipped table."""
+    sim: SimConfig = field(default_factory=SimConfig)
+    prompt: PromptConfig | None = None
+    """None: the checkpoint's (or the default for the baselines). Given: must equal the checkpoint's."""
+    seed: int = 0
+    forward_steps: int = 37
+    random_probs: list[float] = field(default_factory=lambda: [0.02, 0.15, 0.15, 0.68])
+    limit: int = 0
+    """Evaluate only the first N episodes of the split (0: all)."""
+    episode_ids: list[str] = field(default_factory=list)
+    """Evaluate only these episodes (empty: all)."""
+    maps: int = 5
+    """Draw top-down maps for the first N episodes."""
+    map_episodes: list[str] = field(default_factory=list)
+    """... and for these episode ids."""
+    offline: Path | None = None
+    """A convert output dir: also score the checkpoint teacher-forced on its samples of ``split``."""
+    offline_prompts: Literal["auto", "stored", "frames"] = "auto"
+    offline_limit: int = 0
+
+    def __post_init__(self) -> None:
+        if self.max_steps < 1:
+            raise PipelineError(f"eval.max_steps: expected >= 1, got {self.max_steps}")
+        if self.success_distance <= 0:
+            raise PipelineError(f"eval.success_distance: expected > 0, got {self.success_distance}")
+        if not self.policies:
+            raise PipelineError("eval.policies: empty; name at least one of " + ", ".join(POLICIES))
+        for p in self.policies:
+            if p not in POLICIES:
+                raise PipelineError(f"eval.policies: unknown policy {p!r} (known: {', '.join(POLICIES)})")
+        if len(set(self.policies)) != len(self.policies):
+            raise PipelineError(f"eval.policies: listed twice in {self.policies}")
+        if self.limit < 0:
+            raise PipelineError(f"eval.limit: expected >= 0, got {self.limit}")
+
+
+# Keys that choose which episodes are scored or drawn; they do not change any episode's result, so a
+# rerun with other values reuses the finished records.
+_SELECTION_KEYS = (
+    "policies",
+    "limit",
+    "episode_ids",
+    "maps",
+    "map_episodes",
+    "checkpoint",
+    "offline",
+    "offline_prompts",
+    "offline_limit",
+)
+
+
+# --- worker side -------------------------------------------------------------------------------------
+
+_CACHE: dict[str, Any] = {}
+"""Per process: the open simulator (and scene) and the built policies, reused across tasks so a worker
+loads each scene and each model once."""
+
+
+@dataclass(frozen=True)
+class _Job:
+    """Everything a worker needs for one policy (pickled once per task; small)."""
+
+    cfg: EvalConfig
+    policy: str
+    prompt: PromptConfig
+    sim: SimConfig
+    out: Path
+    threads: int = 0
+    """Torch CPU threads per worker (0: torch's default). Pool workers get cores / jobs each: with the
+    default every worker starts one thread per core and they slow each other down several-fold."""
+
+
+@dataclass(frozen=True)
+class _Task:
+    job: _Job
+    episode: Episode
+    draw_map: bool
+
+
+def _simulator(sim_cfg: SimConfig, scene_path: Path) -> Any:
+    from pipeline.sim import make_simulator
+
+    key = config_hash(sim_cfg)
+    if _CACHE.get("sim_key") != key:
+        close_cache()
+        _CACHE["sim"] = make_simulator(sim_cfg)
+        _CACHE["sim_key"] = key
+    sim = _CACHE["sim"]
+    if _CACHE.get("scene") != scene_path:
+        _CACHE.pop("scene", None)
+        sim.open_scene(scene_path)
+        _CACHE["scene"] = scene_path
+    return sim
+
+
+def _policy(job: _Job) -> Policy:
+    cfg = job.cfg
+    key = f"policy:{job.policy}:{cfg.checkpoint}:{cfg.seed}:{cfg.forward_steps}:{cfg.random_probs}"
+    if key not in _CACHE:
+        if job.policy == "checkpoint" and job.threads > 0:
+            import torch
+
+            torch.set_num_threads(job.threads)
+        _CACHE[key] = make_policy(
+            job.policy,
+            checkpoint=cfg.checkpoint,
+            seed=cfg.seed,
+            forward_steps=cfg.forward_steps,
+            random_probs=tuple(cfg.random_probs),
+        )
+    return _CACHE[key]
+
+
+def close_cache() -> None:
+    """Close this process's simulator (the inline executor runs tasks in the main process)."""
+    sim = _CACHE.pop("sim", None)
+    _CACHE.pop("sim_key", None)
+    _CACHE.pop("scene", None)
+    if sim is not None:
+        sim.close()
+
+
+def _color_table(path: Path | None) -> Any:
+    if path is None:
+        return None
+    if "color_table" not in _CACHE:
+        from pipeline.obs.colors import load_color_table
+
+        _CACHE["color_table"] = load_color_table(path)
+    return _CACHE["color_table"]
+
+
+def record_name(episode_id: str) -> str:
+    """File-system-safe record name for an episode id."""
+    return re.sub(r"[^A-Za-z0-9_.-]", "_", episode_id) + ".json"
+
+
+def evaluate_episode(task: _Task, tick: Any = None) -> dict[str, Any]:
+    """Task function: one episode, closed loop; writes its record and returns it (or a skip)."""
+    job, ep = task.job, task.episode
+    cfg = job.cfg
+    base = {
+        "episode_id": ep.episode_id,
+        "trajectory_id": ep.trajectory_id,
+        "instruction_id": ep.instruction_id,
+        "scene": ep.scene,
+        "split": ep.split,
+        "language": ep.language,
+        "policy": job.policy,
+        "strategy": cfg.strategy,
+    }
+    try:
+        sim = _simulator(job.sim, ep.scene_path)
+        policy = _policy(job)
+        trace = run_episode(
+            sim,
+            ep,
+            policy,
+            job.prompt,
+            strategy=cfg.strategy,
+            max_steps=cfg.max_steps,
+            resolutions=cfg.resolutions,
+            color_table=_color_table(cfg.color_table),
+        )
+        metrics: dict[str, Any] = {k: None for k in (*METRIC_KEYS, "d0")}
+        metrics["steps"] = len(trace.actions)
+        if ep.goals:
+            dist = goal_distances(sim, trace.positions, ep.goals[0])
+            metrics = episode_metrics(
+                trace.positions, dist, trace.stop_called, ep.gt_locations, cfg.success_distance, cfg.dtw
+            )
+    except PipelineError as exc:
+        if tick:
+            tick(1)
+        return {**base, "status": "skipped", "reason": "episode_error", "detail": str(exc)}
+    timing = median_timings(trace.timings)
+    record = {
+        **base,
+        "status": "ok",
+        **metrics,
+        "stop_called": trace.stop_called,
+        "collisions": trace.collisions,
+        "queries": trace.queries,
+        "positions": trace.positions,
+        "headings": trace.headings,
+        "actions": trace.actions,
+        "t_render": timing["render"],
+        "t_sop": timing["sop"],
+        "t_model": timing["model"],
+    }
+    if task.draw_map:  # before the record: a run killed in between redraws it on resume
+        from eval.maps import draw_episode_map
+
+        draw_episode_map(
+            sim,
+            ep,
+            record,
+            job.out / "maps" / f"{record_name(ep.episode_id)[:-5]}.png",
+            success_distance=cfg.success_distance,
+        )
+    write_json_atomic(job.out / "episodes" / record_name(ep.episode_id), record)
+    if tick:
+        tick(1)
+    return record
+
+
+# --- driver side -------------------------------------------------------------------------------------
+
+
+def _load_episodes(cfg: EvalConfig, policy: str) -> tuple[list[Episode], list[dict[str, Any]], bool]:
+    """The split's episodes for ``policy`` (after selection), read skips, and whether gt exists."""
+    roles = cfg.roles if cfg.dataset == "rxr" else ()
+    files = episode_files(cfg.dataset, cfg.episodes, cfg.split, roles or ("guide",))
+    has_gt = all(gt.is_file() for _, _, gt in files)
+    if policy == "oracle" and not has_gt:
+        missing = next(gt for _, _, gt in files if not gt.is_file())
+        raise PipelineError(f"eval.policies: 'oracle' replays gt actions, but {missing} does not exist")
+    split = read_split(
+        cfg.dataset,
+        cfg.episodes,
+        cfg.split,
+        cfg.scenes,
+        roles=roles or ("guide",),
+        languages=cfg.languages or None,
+        need_actions=policy == "oracle",
+        require_gt=False,
+    )
+    eps = split.episodes
+    if cfg.episode_ids:
+        wanted = set(cfg.episode_ids)
+        eps = [e for e in eps if e.episode_id in wanted]
+    if cfg.limit:
+        eps = eps[: cfg.limit]
+    skipped = [dataclasses.asdict(s) for s in split.skipped]
+    if cfg.episode_ids:
+        skipped = [s for s in skipped if s["episode_id"] in set(cfg.episode_ids)]
+    return eps, skipped, has_gt
+
+
+def _job_config(cfg: EvalConfig, policy: str, prompt: PromptConfig, sim: SimConfig) -> dict[str, Any]:
+    """What one policy's results depend on (binds its output directory)."""
+    d = to_dict(cfg)
+    for k in _SELECTION_KEYS:
+        d.pop(k, None)
+    d.update(policy=policy, prompt=to_dict(prompt), sim=to_dict(sim))
+    if policy == "checkpoint":
+        d["checkpoint"] = str(cfg.checkpoint)
+    return d
+
+
+def _load_records(out: Path, eps: list[Episode]) -> dict[str, dict[str, Any]]:
+    found = {}
+    for ep in eps:
+        p = out / "episodes" / record_name(ep.episode_id)
+        if p.is_file():
+            try:
+                rec = json.loads(p.read_text(encoding="utf-8"))
+            except json.JSONDecodeError:
+                continue  # never completed (records are written atomically, but be safe): redo it
+            if rec.get("episode_id") == ep.episode_id:
+                found[ep.episode_id] = rec
+    return found
+
+
+_ROW_FIELDS: list[tuple[str, pa.DataType]] = [
+    ("episode_id", pa.string()),
+    ("trajectory_id", pa.string()),
+    ("instruction_id", pa.string()),
+    ("scene", pa.dictionary(pa.int32(), pa.string())),
+    ("split", pa.dictionary(pa.int32(), pa.string())),
+    ("language", pa.dictionary(pa.int32(), pa.string())),
+    ("policy", pa.dictionary(pa.int32(), pa.string())),
+    ("strategy", pa.dictionary(pa.int32(), pa.string())),
+    ("ne", pa.float64()),
+    ("success", pa.float64()),
+    ("oracle_success", pa.float64()),
+    ("spl", pa.float64()),
+    ("path_length", pa.float64()),
+    ("ndtw", pa.float64()),
+    ("sdtw", pa.float64()),
+    ("d0", pa.float64()),
+    ("steps", pa.int32()),
+    ("stop_called", pa.bool_()),
+    ("collisions", pa.int32()),
+    ("queries", pa.int32()),
+    ("t_render", pa.float64()),
+    ("t_sop", pa.float64()),
+    ("t_model", pa.float64()),
+    ("actions", pa.list_(pa.int8())),
+    ("positions", pa.list_(pa.list_(pa.float32(), 3))),
+    ("headings", pa.list_(pa.float32())),
+]
+EPISODES_SCHEMA = pa.schema(
+    [pa.field(n, t) for n, t in _ROW_FIELDS], metadata={"solnav.schema": "eval_episodes"}
+)
+
+
+def _write_outputs(
+    out: Path, cfg: EvalConfig, policy: str, records: list[dict[str, Any]], summary: dict[str, Any]
+) -> None:
+    table = pa.Table.from_pylist(
+        [{n: r.get(n) for n, _ in _ROW_FIELDS} for r in records], schema=EPISODES_SCHEMA
+    )
+    write_shard(out, "episodes.parquet", [table], EPISODES_SCHEMA, WriterOptions())
+    write_json_atomic(out / "summary.json", summary)
+    if cfg.dataset == "r2r":
+        preds = {
+            r["episode_id"]: [
+                {"position": p, "heading": h, "stop": bool(r["stop_called"]) and i == len(r["positions"]) - 1}
+                for i, (p, h) in enumerate(zip(r["positions"], r["headings"], strict=True))
+            ]
+            for r in records
+        }
+        write_json_atomic(out / "predictions_r2r.json", preds)
+    else:
+        lines = []
+        for r in records:
+            path = [r["positions"][0]]
+            for p in r["positions"][1:]:
+                if p != path[-1]:
+                    path.append(p)
+            iid = int(r["instruction_id"]) if r["instruction_id"].isdigit() else r["instruction_id"]
+            lines.append({"instruction_id": iid, "path": path})
+        lines.sort(key=lambda x: (isinstance(x["instruction_id"], str), x["instruction_id"]))
+        write_text_atomic(out / "predictions_rxr.jsonl", "".join(json.dumps(x) + "\n" for x in lines))
+
+
+def _finite(x: Any) -> Any:
+    """JSON has no inf: write unreachable distances as null-safe strings."""
+    if isinstance(x, float) and not math.isfinite(x):
+        return "inf" if x > 0 else "-inf"
+    if isinstance(x, dict):
+        return {k: _finite(v) for k, v in x.items()}
+    return x
+
+
+def _progress(enabled: bool) -> Any:
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+
+    return Progress(
+        TextColumn("[bold]{task.description}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TextColumn("{task.fields[sr]}"),
+        TimeRemainingColumn(),
+        disable=not enabled,
+        transient=False,
+    )
+
+
+def _run_policy(
+    cfg: EvalConfig,
+    policy: str,
+    prompt: PromptConfig,
+    sim: SimConfig,
+    *,
+    progress: bool,
+    jobs: int,
+    executor: str,
+    address: str | None,
+) -> dict[str, Any]:
+    from pipeline.executors import run_tasks
+
+    eps, skipped, has_gt = _load_episodes(cfg, policy)
+    out = cfg.out / policy
+    jc = _job_config(cfg, policy, prompt, sim)
+    claim_out_dir(out, "eval", jc, config_hash(jc))
+    done = _load_records(out, eps)
+    threads = max(1, (os.cpu_count() or 1) // jobs) if executor == "local" and jobs > 1 else 0
+    job = _Job(cfg, policy, prompt, sim, out, threads)
+    map_ids = {e.episode_id for e in eps[: cfg.maps]} | set(cfg.map_episodes)
+    todo = [
+        _Task(
+            job,
+            e,
+            e.episode_id in map_ids
+            and not (out / "maps" / f"{record_name(e.episode_id)[:-5]}.png").is_file(),
+        )
+        for e in eps
+        if e.episode_id not in done
+    ]
+    results: dict[str, dict[str, Any]] = dict(done)
+
+    def sr_text() -> str:
+        ok = [r for r in results.values() if r.get("status") == "ok" and r.get("success") is not None]
+        return f"SR {100 * np.mean([r['success'] for r in ok]):.1f}%" if ok else ""
+
+    with _progress(progress) as bar:
+        bar_id = bar.add_task(f"eval {policy}", total=len(eps), completed=len(done), sr=sr_text())
+
+        def on_result(i: int, rec: dict[str, Any]) -> None:
+            results[rec["episode_id"]] = rec
+            bar.update(bar_id, completed=len(results), sr=sr_text())
+
+        try:
+            run_tasks(
+                evaluate_episode, todo, executor=executor, jobs=jobs, address=address, on_result=on_result
+            )
+        finally:
+            close_cache()
+    records = [results[e.episode_id] for e in eps if results.get(e.episode_id, {}).get("status") == "ok"]
+    skipped += [
+        {"split": cfg.split, "episode_id": r["episode_id"], "reason": r["reason"], "detail": r["detail"]}
+        for r in results.values()
+        if r.get("status") == "skipped"
+    ]
+    scored = [r for r in records if r.get("ne") is not None]
+    summary: dict[str, Any] = {
+        "policy": policy,
+        "split": cfg.split,
+        "dataset": cfg.dataset,
+        "strategy": cfg.strategy,
+        "dtw": cfg.dtw,
+        "episodes_evaluated": len(records),
+        "skipped": len(skipped),
+        "skip_reasons": _count(s["reason"] for s in skipped),
+        "skipped_episodes": skipped,
+        "metrics": summarize(scored) if scored else None,
+    }
+    if records and not scored:
+        summary["note"] = "no goals in this split (a test split): predictions written, no metrics"
+    elif not records:
+        summary["note"] = "no episode evaluated (see skipped_episodes)"
+    elif not has_gt:
+        summary["note"] = "no gt file: nDTW / SDTW not computed"
+    if policy == "checkpoint":
+        summary["checkpoint"] = str(cfg.checkpoint)
+    _write_outputs(out, cfg, policy, records, _finite(summary))
+    timing = {k: _median([r[k] for r in records]) for k in ("t_render", "t_sop", "t_model")}
+    brief = {k: v for k, v in summary.items() if k != "skipped_episodes"}
+    return {**brief, "episodes_resumed": len(done), "latency_median_s": timing, "out": str(out)}
+
+
+def _count(items: Any) -> dict[str, int]:
+    out: dict[str, int] = {}
+    for x in items:
+        out[x] = out.get(x, 0) + 1
+    return dict(sorted(out.items()))
+
+
+def _median(values: list[Any]) -> float | None:
+    vals = [v for v in values if v is not None]
+    return float(np.median(vals)) if vals else None
+
+
+def _absolute(cfg: EvalConfig) -> EvalConfig:
+    def a(p: Path | None) -> Path | None:
+        return None if p is None else Path(p).expanduser().absolute()
+
+    return dataclasses.replace(
+        cfg,
+        episodes=a(cfg.episodes),
+        scenes=a(cfg.scenes),
+        out=a(cfg.out),
+        checkpoint=a(cfg.checkpoint),
+        color_table=a(cfg.color_table),
+        offline=a(cfg.offline),
+    )
+
+
+def run(
+    cfg: EvalConfig,
+    *,
+    progress: bool = True,
+    jobs: int = 1,
+    executor: str = "local",
+    address: str | None = None,
+) -> dict[str, Any]:
+    """Evaluate every policy of ``cfg.policies``; returns the summaries and the metrics table."""
+    cfg = _absolute(cfg)
+    sim = resolve_sim(cfg.sim)
+    if not cfg.episodes.is_dir():
+        raise PipelineError(f"eval.episodes: {cfg.episodes}: not a directory")
+    if not cfg.scenes.is_dir():
+        raise PipelineError(f"eval.scenes: {cfg.scenes}: not a directory")
+    prompts: dict[str, PromptConfig] = {}
+    for policy in cfg.policies:
+        if policy == "checkpoint":
+            cp = _policy(_Job(cfg, "checkpoint", PromptConfig(), sim, cfg.out))
+            assert isinstance(cp, CheckpointPolicy)
+            prompts[policy] = check_prompt_config(cfg.prompt, cp.prompt_config, cp.checkpoint)
+        else:
+            prompts[policy] = cfg.prompt or PromptConfig()
+    summaries = {}
+    for policy in cfg.policies:
+        summaries[policy] = _run_policy(
+            cfg,
+            policy,
+            prompts[policy],
+            sim,
+            progress=progress,
+            jobs=jobs,
+            executor=executor,
+            address=address,
+        )
+    if cfg.offline is not None and "checkpoint" in cfg.policies:
+        from eval.offline import offline_scores
+
+        cp = _policy(_Job(cfg, "checkpoint", prompts["checkpoint"], sim, cfg.out))
+        assert isinstance(cp, CheckpointPolicy)
+        scores = offline_scores(
+            cp.predictor,
+            cfg.offline,
+            cfg.split,
+            prompts=cfg.offline_prompts,
+            limit=cfg.offline_limit,
+        )
+        write_json_atomic(cfg.out / "checkpoint" / "offline.json", scores)
+        summaries["checkpoint"]["offline"] = scores
+    table = metrics_table({p: s["metrics"] or {} for p, s in summaries.items()})
+    header = f"{cfg.dataset} {cfg.split}, strategy {cfg.strategy}, dtw {cfg.dtw}\n\n"
+    write_text_atomic(cfg.out / "metrics.md", header + table)
+    result = {
+        "out": str(cfg.out),
+        "split": cfg.split,
+        "strategy": cfg.strategy,
+        "policies": {p: _finite(s) for p, s in summaries.items()},
+        "table": table,
+    }
+    write_json_atomic(cfg.out / "summary.json", {k: v for k, v in result.items() if k != "out"})
+    return result

@@ -1,0 +1,114 @@
+"""The checkpoint policy end to end: a tiny model trained on the demo conversion, evaluated closed loop
+with its own prompt config, refused with another one, scored offline, and timed by the latency bench."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import pytest
+from conftest import DEMO_MANIFEST
+from train_support import tiny_bert
+
+from eval import run as eval_run
+from eval.bench import bench_latency
+from eval.run import EvalConfig
+from pipeline.config import load_manifest, load_stage_config
+from pipeline.errors import PipelineError
+from pipeline.obs.prompt import PromptConfig
+
+TRAINED_PROMPT = PromptConfig(style="compact", history=False, current=4)
+
+
+@pytest.fixture(scope="module")
+def checkpoint(demo_convert: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    from train.run import TrainConfig, run
+
+    bert = tiny_bert(tmp_path_factory.mktemp("bert"))
+    out = tmp_path_factory.mktemp("train") / "out"
+    cfg = TrainConfig(
+        data=[demo_convert],
+        out=out,
+        model=str(bert),
+        pooling="mean",
+        head="mlp",
+        max_length=256,
+        batch_size=8,
+        eval_batch_size=16,
+        max_steps=6,
+        eval_steps=6,
+        logging_steps=3,
+        eval_splits=["val_seen"],
+        prompt=TRAINED_PROMPT,
+        length_stats_samples=16,
+        max_train_samples=48,
+        max_eval_samples=16,
+    )
+    run(cfg, progress=False)
+    return out
+
+
+def cfg_for(demo_root: Path, out: Path, checkpoint: Path, *overrides: str) -> EvalConfig:
+    doc = load_manifest(DEMO_MANIFEST)
+    doc["eval"].pop("offline", None)
+    sets = [
+        f'eval.episodes="{demo_root / "datasets" / "R2R_VLNCE_synthetic"}"',
+        f'eval.scenes="{demo_root / "scene_datasets"}"',
+        f'eval.out="{out}"',
+        f'eval.checkpoint="{checkpoint}"',
+        'eval.policies=["checkpoint"]',
+        "eval.limit=2",
+        "eval.max_steps=30",
+        "eval.maps=1",
+    ]
+    return load_stage_config(doc, "eval", EvalConfig, sets + list(overrides))
+
+
+@pytest.mark.slow
+def test_checkpoint_runs_closed_loop_with_its_prompt_config(
+    demo_root: Path, demo_convert: Path, checkpoint: Path, tmp_path: Path
+) -> None:
+    cfg = cfg_for(
+        demo_root, tmp_path / "e", checkpoint, f'eval.offline="{demo_convert}"', "eval.offline_limit=40"
+    )
+    res = eval_run.run(cfg, progress=False)
+    s = res["policies"]["checkpoint"]
+    assert s["metrics"]["episodes"] == 2
+    assert s["latency_median_s"]["t_model"] > 0 and s["latency_median_s"]["t_sop"] > 0
+    bound = json.loads((tmp_path / "e" / "checkpoint" / "config.json").read_text())["config"]
+    assert bound["prompt"]["style"] == "compact" and bound["prompt"]["history"] is False
+    for f in (tmp_path / "e" / "checkpoint" / "episodes").glob("*.json"):
+        rec = json.loads(f.read_text())
+        assert rec["queries"] == rec["steps"] == len(rec["actions"])  # strategy "first": one query a step
+        assert rec["steps"] <= 30 and len(rec["positions"]) == rec["steps"] + 1
+    off = s["offline"]
+    assert off["samples"] == 40 and 0.0 <= off["step0_accuracy"] <= 1.0
+    assert len(off["head_accuracy"]) == 4 and sum(map(sum, off["confusion"])) == 40
+    assert json.loads((tmp_path / "e" / "checkpoint" / "offline.json").read_text())["samples"] == 40
+
+
+def test_checkpoint_with_another_prompt_config_is_refused(
+    demo_root: Path, checkpoint: Path, tmp_path: Path
+) -> None:
+    cfg = cfg_for(demo_root, tmp_path / "e", checkpoint, 'eval.prompt.style="paper"')
+    with pytest.raises(PipelineError, match=r"eval.prompt: differs .*style='paper' \(trained 'compact'\)"):
+        eval_run.run(cfg, progress=False)
+    assert not (tmp_path / "e" / "checkpoint").exists()
+
+
+def test_missing_checkpoint_dir_is_named(demo_root: Path, tmp_path: Path) -> None:
+    cfg = cfg_for(demo_root, tmp_path / "e", tmp_path / "no-such-train")
+    with pytest.raises(PipelineError, match="eval.checkpoint: .*no-such-train: not found"):
+        eval_run.run(cfg, progress=False)
+
+
+@pytest.mark.slow
+def test_latency_bench_reports_every_part(checkpoint: Path) -> None:
+    r: dict[str, Any] = bench_latency(checkpoint, steps=8)
+    m = r["median_ms"]
+    assert r["steps"] == 8
+    for key in ("render_sparse", "render_full", "render_full_640", "sop_sparse", "sop_full", "model"):
+        assert m[key] is not None and m[key] > 0, key
+    assert m["render_full_640"] > m["render_full"] > m["render_sparse"]
+    assert "model forward" in r["table"]

@@ -1,0 +1,102 @@
+"""Baseline policies, the prompt-config check, offline accuracy arithmetic (no simulator needed)."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from eval.offline import accuracy_report
+from eval.policies import ForwardPolicy, OraclePolicy, RandomPolicy, check_prompt_config, make_policy
+from pipeline.episodes import Episode
+from pipeline.errors import PipelineError
+from pipeline.obs.prompt import PromptConfig
+
+
+def episode(eid: str = "1", actions: tuple[int, ...] | None = (3, 3, 1, 3, 0)) -> Episode:
+    return Episode(
+        dataset="r2r",
+        split="val_unseen",
+        episode_id=eid,
+        trajectory_id=eid,
+        scene="s",
+        scene_path=Path("s.glb"),
+        start_position=(0.0, 0.0, 0.0),
+        start_yaw=0.0,
+        goals=((1.0, 0.0, 0.0),),
+        goal_radius=3.0,
+        reference_path=((0.0, 0.0, 0.0), (1.0, 0.0, 0.0)),
+        instruction="go",
+        instruction_id=eid,
+        language="en-US",
+        role="",
+        gt_actions=actions,
+        gt_locations=None,
+        source="x",
+    )
+
+
+def test_oracle_chunks_are_the_training_targets() -> None:
+    p = OraclePolicy()
+    p.reset(episode())
+    assert p.predict(0, None) == [3, 3, 1, 3]
+    assert p.predict(3, None) == [3, 0, 0, 0]
+    assert p.predict(9, None) == [0, 0, 0, 0]
+    with pytest.raises(PipelineError, match="needs gt actions"):
+        p.reset(episode(actions=None))
+
+
+def test_forward_walks_then_stops() -> None:
+    p = ForwardPolicy(steps=2)
+    assert [p.predict(t, None)[0] for t in range(4)] == [3, 3, 0, 0]
+
+
+def test_random_is_seeded_per_episode_and_follows_its_distribution() -> None:
+    a, b = RandomPolicy(seed=7), RandomPolicy(seed=7)
+    a.reset(episode("1"))
+    first = [a.predict(t, None) for t in range(5)]
+    a.reset(episode("2"))
+    a.predict(0, None)
+    b.reset(episode("1"))  # a fresh worker, another order: the same actions for episode 1
+    assert [b.predict(t, None) for t in range(5)] == first
+    a.reset(episode("3"))
+    draws = np.array([a.predict(t, None) for t in range(2000)]).ravel()
+    assert abs(np.mean(draws == 3) - 0.68) < 0.03 and abs(np.mean(draws == 0) - 0.02) < 0.01
+
+
+def test_make_policy_names_problems() -> None:
+    with pytest.raises(PipelineError, match="eval.checkpoint: required"):
+        make_policy("checkpoint", checkpoint=None, seed=0, forward_steps=1, random_probs=(1, 1, 1, 1))
+    with pytest.raises(PipelineError, match="unknown policy"):
+        make_policy("smart", checkpoint=None, seed=0, forward_steps=1, random_probs=(1, 1, 1, 1))
+    with pytest.raises(PipelineError, match="not found"):
+        make_policy(
+            "checkpoint", checkpoint=Path("/nonexistent/ckpt"), seed=0, forward_steps=1, random_probs=()
+        )
+    with pytest.raises(PipelineError, match="random_probs"):
+        RandomPolicy(0, (1.0, 2.0))
+
+
+def test_prompt_config_mismatch_is_named() -> None:
+    trained = PromptConfig()
+    assert check_prompt_config(None, trained, Path("ck")) is trained
+    assert check_prompt_config(PromptConfig(), trained, Path("ck")) == trained
+    with pytest.raises(PipelineError, match=r"current=4 \(trained 6\).*history=False \(trained True\)"):
+        check_prompt_config(replace(trained, current=4, history=False), trained, Path("ck"))
+
+
+def test_offline_accuracy_by_hand() -> None:
+    gt = np.array([[3, 3, 1, 0], [1, 3, 0, 0], [0, 0, 0, 0], [3, 2, 2, 3]])
+    pred = np.array([[3, 3, 1, 0], [2, 3, 0, 0], [0, 0, 0, 0], [3, 2, 3, 3]])
+    r = accuracy_report(pred, gt, steps=np.array([0, 5, 9, 0]))
+    assert r["step0_accuracy"] == 0.75
+    assert r["head_accuracy"] == [0.75, 1.0, 0.75, 1.0]
+    assert r["chunk_accuracy"] == 0.5
+    assert r["first_step_accuracy"] == 1.0
+    assert r["recall"]["turn_left"] == 0.0 and r["recall"]["move_forward"] == 1.0
+    assert r["recall"]["turn_right"] is None
+    assert r["confusion"][1][2] == 1
+    with pytest.raises(PipelineError, match="do not match"):
+        accuracy_report(pred[:2], gt, steps=np.zeros(4))

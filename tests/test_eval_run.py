@@ -1,0 +1,325 @@
+"""Closed-loop eval on the synthetic demo: harness check, convert equivalence, resume, bad inputs."""
+
+from __future__ import annotations
+
+import gzip
+import json
+import shutil
+from pathlib import Path
+from typing import Any
+
+import pyarrow.parquet as pq
+import pytest
+from conftest import DEMO_MANIFEST, demo_overrides
+
+from eval import run as eval_run
+from eval.loop import run_episode
+from eval.offline import read_rows
+from eval.policies import OraclePolicy
+from eval.run import EvalConfig
+from pipeline.config import load_manifest, load_stage_config
+from pipeline.episodes import read_split
+from pipeline.errors import PipelineError
+from pipeline.obs.prompt import PromptConfig
+from pipeline.shards import shard_files
+
+DEMO_SPLIT = "val_unseen"
+
+
+def eval_cfg(demo_root: Path, out: Path, *overrides: str, episodes: Path | None = None) -> EvalConfig:
+    ds = episodes or demo_root / "datasets" / "R2R_VLNCE_synthetic"
+    sets = [
+        f'eval.episodes="{ds}"',
+        f'eval.scenes="{demo_root / "scene_datasets"}"',
+        f'eval.out="{out}"',
+        'eval.policies=["oracle", "random", "forward"]',
+        "eval.maps=1",
+    ]
+    # The demo's [eval] table as shipped, minus the checkpoint (trained elsewhere) and offline scoring.
+    doc = load_manifest(DEMO_MANIFEST)
+    doc["eval"].pop("offline", None)
+    doc["eval"].pop("checkpoint", None)
+    return load_stage_config(doc, "eval", EvalConfig, sets + list(overrides))
+
+
+@pytest.fixture(scope="module")
+def baseline_eval(demo_root: Path, tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
+    out = tmp_path_factory.mktemp("eval")
+    return eval_run.run(eval_cfg(demo_root, out), progress=False)
+
+
+@pytest.mark.slow
+def test_oracle_is_near_perfect_and_baselines_are_not(baseline_eval: dict[str, Any]) -> None:
+    pol = baseline_eval["policies"]
+    oracle = pol["oracle"]["metrics"]
+    assert oracle["episodes"] >= 3
+    assert oracle["success"] >= 0.95 and oracle["spl"] >= 0.9
+    assert oracle["ndtw"] >= 0.9
+    for name in ("random", "forward"):
+        assert pol[name]["metrics"]["success"] <= oracle["success"] - 0.3, name
+    assert "| oracle |" in baseline_eval["table"] and "| random |" in baseline_eval["table"]
+
+
+@pytest.mark.slow
+def test_outputs_rows_predictions_and_map(baseline_eval: dict[str, Any]) -> None:
+    out = Path(baseline_eval["out"])
+    assert (out / "metrics.md").read_text().count("|") > 10
+    rows = pq.read_table(out / "oracle" / "episodes.parquet").to_pylist()
+    n = baseline_eval["policies"]["oracle"]["metrics"]["episodes"]
+    assert len(rows) == n and all(r["stop_called"] for r in rows)
+    preds = json.loads((out / "oracle" / "predictions_r2r.json").read_text())
+    assert set(preds) == {r["episode_id"] for r in rows}
+    first = preds[rows[0]["episode_id"]]
+    assert set(first[0]) == {"position", "heading", "stop"}
+    assert first[-1]["stop"] and not any(p["stop"] for p in first[:-1])
+    assert len(first) == rows[0]["steps"] + 1
+    maps = sorted((out / "oracle" / "maps").glob("*.png"))
+    assert len(maps) == 1 and maps[0].stat().st_size > 5000
+
+
+@pytest.mark.slow
+def test_strategies_agree_for_the_oracle(
+    demo_root: Path, tmp_path: Path, baseline_eval: dict[str, Any]
+) -> None:
+    """chunk and chain execute exactly the gt sequence for the oracle, like first does."""
+    ref = baseline_eval["policies"]["oracle"]["metrics"]
+    for strategy in ("chunk", "chain"):
+        cfg = eval_cfg(
+            demo_root, tmp_path / strategy, f'eval.strategy="{strategy}"', 'eval.policies=["oracle"]'
+        )
+        got = eval_run.run(cfg, progress=False)["policies"]["oracle"]["metrics"]
+        assert got == ref, strategy
+
+
+@pytest.mark.slow
+def test_eval_and_convert_give_identical_grids_and_prompts(demo_root: Path, demo_convert: Path) -> None:
+    """convert's samples for an episode vs eval's oracle replay of it, step by step."""
+    from pipeline.sim import make_simulator
+    from stages.convert import ConvertConfig, resolve_sim
+
+    ccfg = load_stage_config(DEMO_MANIFEST, "convert", ConvertConfig, demo_overrides(demo_root, demo_convert))
+    split = ccfg.splits[-1]
+    eps = read_split("r2r", ccfg.episodes, split, ccfg.scenes).episodes
+    ep = eps[0]
+    samples = [r for f in shard_files(demo_convert, "samples", split) for r in read_rows(f)]
+    mine = sorted((r for r in samples if r["episode_id"] == ep.episode_id), key=lambda r: r["step"])
+    frames = [r for f in shard_files(demo_convert, "frames", split) for r in read_rows(f)]
+    key = mine[0]["frames_key"]
+    frows = {r["step"]: r for r in frames if r["frames_key"] == key}
+    sim = make_simulator(resolve_sim(ccfg.sim))
+    try:
+        sim.open_scene(ep.scene_path)
+        trace = run_episode(sim, ep, OraclePolicy(), ccfg.prompt, resolutions=ccfg.resolutions, record=True)
+    finally:
+        sim.close()
+    assert len(trace.prompts) == len(mine) == len(ep.gt_actions)
+    for t, row in enumerate(mine):
+        assert trace.prompts[t] == row["prompt"], f"step {t}"
+        for n in ccfg.resolutions:
+            g = trace.frames[t][n]
+            assert g.depth.ravel().tolist() == frows[t][f"depth_{n}"], (t, n)
+            assert g.semantic.ravel().tolist() == frows[t][f"semantic_{n}"], (t, n)
+            assert g.color.ravel().tolist() == frows[t][f"color_{n}"], (t, n)
+
+
+@pytest.mark.slow
+def test_killed_eval_resumes_with_the_same_summary(
+    demo_root: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, baseline_eval: dict[str, Any]
+) -> None:
+    cfg = eval_cfg(demo_root, tmp_path / "e", 'eval.policies=["random"]')
+    real = eval_run.evaluate_episode
+    calls = {"n": 0}
+
+    def dies_on_third(task: Any, tick: Any = None) -> dict[str, Any]:
+        calls["n"] += 1
+        if calls["n"] == 3:
+            raise KeyboardInterrupt  # the user's Ctrl-C, mid-run
+        return real(task, tick)
+
+    monkeypatch.setattr(eval_run, "evaluate_episode", dies_on_third)
+    with pytest.raises(KeyboardInterrupt):
+        eval_run.run(cfg, progress=False)
+    assert len(list((tmp_path / "e" / "random" / "episodes").glob("*.json"))) == 2
+    monkeypatch.setattr(eval_run, "evaluate_episode", real)
+    resumed = eval_run.run(cfg, progress=False)["policies"]["random"]
+    assert resumed["episodes_resumed"] == 2
+    assert resumed["metrics"] == baseline_eval["policies"]["random"]["metrics"]
+    fresh = json.loads((Path(baseline_eval["out"]) / "random" / "summary.json").read_text())
+    again = json.loads((tmp_path / "e" / "random" / "summary.json").read_text())
+    assert again == fresh
+    # A third run does no work.
+    assert (
+        eval_run.run(cfg, progress=False)["policies"]["random"]["episodes_resumed"]
+        == resumed["metrics"]["episodes"]
+    )
+    # Another config in the same out dir is refused rather than mixed in.
+    with pytest.raises(PipelineError, match="outputs never mix"):
+        eval_run.run(
+            eval_cfg(demo_root, tmp_path / "e", 'eval.policies=["random"]', "eval.seed=5"), progress=False
+        )
+
+
+def _strip_split(src: Path, dst: Path, split: str) -> None:
+    """A test-style split: no goals, no reference path, no gt file."""
+    (dst / split).mkdir(parents=True)
+    with gzip.open(src / split / f"{split}.json.gz", "rt") as fh:
+        doc = json.load(fh)
+    for ep in doc["episodes"]:
+        ep.pop("goals", None)
+        ep.pop("reference_path", None)
+    with gzip.open(dst / split / f"{split}.json.gz", "wt") as fh:
+        json.dump(doc, fh)
+
+
+@pytest.mark.slow
+def test_split_without_goals_writes_predictions_and_no_metrics(demo_root: Path, tmp_path: Path) -> None:
+    ds = tmp_path / "ds"
+    _strip_split(demo_root / "datasets" / "R2R_VLNCE_synthetic", ds, DEMO_SPLIT)
+    cfg = eval_cfg(
+        demo_root, tmp_path / "e", 'eval.policies=["forward"]', "eval.forward_steps=3", episodes=ds
+    )
+    res = eval_run.run(cfg, progress=False)["policies"]["forward"]
+    assert res["metrics"] is None and "no metrics" in res["note"]
+    preds = json.loads((tmp_path / "e" / "forward" / "predictions_r2r.json").read_text())
+    assert preds and all(len(v) == 5 and v[-1]["stop"] for v in preds.values())
+    with pytest.raises(PipelineError, match="oracle.*does not exist"):
+        eval_run.run(
+            eval_cfg(demo_root, tmp_path / "o", 'eval.policies=["oracle"]', episodes=ds), progress=False
+        )
+
+
+@pytest.mark.slow
+def test_missing_scene_is_a_recorded_skip(demo_root: Path, tmp_path: Path) -> None:
+    scenes = tmp_path / "scenes"
+    shutil.copytree(demo_root / "scene_datasets", scenes)
+    split = "train"  # the demo's val_unseen has a single house; train spans several
+    eps = read_split("r2r", demo_root / "datasets" / "R2R_VLNCE_synthetic", split, scenes).episodes
+    gone = eps[0].scene
+    lost = [e for e in eps if e.scene == gone]
+    assert 0 < len(lost) < len(eps)
+    shutil.rmtree(eps[0].scene_path.parent)  # under the copy: read_split resolved it against `scenes`
+    cfg = eval_cfg(
+        demo_root,
+        tmp_path / "e",
+        'eval.policies=["oracle"]',
+        f'eval.scenes="{scenes}"',
+        f'eval.split="{split}"',
+    )
+    res = eval_run.run(cfg, progress=False)["policies"]["oracle"]
+    assert res["skip_reasons"].get("unknown_scene") == len(lost)
+    assert res["metrics"]["episodes"] == len(eps) - len(lost)
+    listed = json.loads((tmp_path / "e" / "oracle" / "summary.json").read_text())["skipped_episodes"]
+    assert len(listed) == len(lost) and all(gone in s["detail"] for s in listed)
+
+
+def test_config_errors_name_the_key(demo_root: Path, tmp_path: Path) -> None:
+    with pytest.raises(PipelineError, match="eval.policies: unknown policy 'smart'"):
+        eval_cfg(demo_root, tmp_path, 'eval.policies=["smart"]')
+    with pytest.raises(PipelineError, match="eval.strategy"):
+        eval_cfg(demo_root, tmp_path, 'eval.strategy="all"')
+    with pytest.raises(PipelineError, match="eval.checkpoint: required"):
+        eval_run.run(eval_cfg(demo_root, tmp_path / "c", 'eval.policies=["checkpoint"]'), progress=False)
+    with pytest.raises(PipelineError, match="eval.episodes"):
+        eval_run.run(eval_cfg(demo_root, tmp_path, episodes=tmp_path / "nope"), progress=False)
+    assert isinstance(eval_cfg(demo_root, tmp_path, "eval.prompt.style='compact'").prompt, PromptConfig)
+
+
+@pytest.mark.slow
+def test_cli_runs_eval_from_the_manifest(demo_root: Path, tmp_path: Path) -> None:
+    from typer.testing import CliRunner
+
+    from pipeline.cli import app
+
+    sets = [
+        f'eval.episodes="{demo_root / "datasets" / "R2R_VLNCE_synthetic"}"',
+        f'eval.scenes="{demo_root / "scene_datasets"}"',
+        f'eval.out="{tmp_path / "e"}"',
+        'eval.policies=["oracle", "forward"]',
+        "eval.limit=2",
+        "eval.maps=0",
+    ]
+    second = read_split(
+        "r2r", demo_root / "datasets" / "R2R_VLNCE_synthetic", DEMO_SPLIT, demo_root / "scene_datasets"
+    )
+    wanted = second.episodes[1].episode_id
+    sets.append(f'eval.map_episodes=["{wanted}"]')  # a map on request
+    args = ["run", "eval", str(DEMO_MANIFEST), "--json"] + [x for s in sets for x in ("--set", s)]
+    result = CliRunner().invoke(app, args)
+    assert result.exit_code == 0, result.output
+    doc = json.loads(result.stdout)
+    assert doc["policies"]["oracle"]["metrics"]["success"] == 1.0
+    assert doc["policies"]["forward"]["metrics"]["episodes"] == 2
+    assert [p.stem for p in (tmp_path / "e" / "forward" / "maps").glob("*.png")] == [wanted]
+    bad = CliRunner().invoke(app, ["run", "eval", str(DEMO_MANIFEST), "--set", "eval.strategy=all"])
+    assert bad.exit_code == 2 and "eval.strategy" in bad.output
+
+
+@pytest.mark.slow
+def test_offline_prompts_from_frames_equal_the_stored_ones(demo_convert: Path) -> None:
+    from eval.offline import load_samples
+
+    cfg = PromptConfig()  # the demo manifest's convert prompt
+    stored, gt, steps, ids = load_samples(demo_convert, DEMO_SPLIT, cfg, "stored", limit=30)
+    rendered, gt2, _, ids2 = load_samples(demo_convert, DEMO_SPLIT, cfg, "frames", limit=30)
+    assert ids == ids2 and (gt == gt2).all() and len(stored) == 30
+    assert rendered == stored
+    other = PromptConfig(style="compact", history=False)
+    with pytest.raises(PipelineError, match="field 'prompt'"):
+        load_samples(demo_convert, DEMO_SPLIT, other, "stored", limit=5)
+    auto, *_ = load_samples(demo_convert, DEMO_SPLIT, other, "auto", limit=5)
+    assert auto[0].startswith("task: ")  # re-rendered in the checkpoint's layout
+
+
+@pytest.mark.slow
+def test_rxr_predictions_in_the_leaderboard_format(tmp_path: Path) -> None:
+    from pipeline.sim.demo import generate
+
+    root = tmp_path / "rxr"
+    generate(root, scenes=3, episodes_per_scene=2, seed=1, fmt="rxr", progress=False)
+    ds = root / "datasets" / "RxR_VLNCE_synthetic"
+    # RxR-CE gt uses 30 degree turns: the rxr_ce preset replays it (SOL-Nav's 15 degrees need rederived gt).
+    sets = ['eval.policies=["oracle"]', 'eval.dataset="rxr"', 'eval.sim.preset="rxr_ce"']
+    cfg = eval_cfg(root, tmp_path / "e", *sets, episodes=ds)
+    res = eval_run.run(cfg, progress=False)["policies"]["oracle"]
+    assert res["metrics"]["success"] >= 0.95
+    lines = [
+        json.loads(x) for x in (tmp_path / "e" / "oracle" / "predictions_rxr.jsonl").read_text().splitlines()
+    ]
+    assert len(lines) == res["metrics"]["episodes"]
+    ids = [x["instruction_id"] for x in lines]
+    assert ids == sorted(ids) and all(isinstance(i, int) for i in ids)
+    for x in lines:
+        path = x["path"]
+        assert all(a != b for a, b in zip(path, path[1:], strict=False))  # positions that changed only
+
+
+@pytest.mark.slow
+def test_process_pool_gives_the_inline_result(
+    demo_root: Path, tmp_path: Path, baseline_eval: dict[str, Any]
+) -> None:
+    cfg = eval_cfg(demo_root, tmp_path / "e", 'eval.policies=["random"]', "eval.maps=0")
+    res = eval_run.run(cfg, progress=False, jobs=2)["policies"]["random"]
+    assert res["metrics"] == baseline_eval["policies"]["random"]["metrics"]
+
+
+def test_strategies_query_the_policy_as_documented(demo_root: Path) -> None:
+    from eval.policies import ForwardPolicy
+    from pipeline.sim import make_simulator
+    from stages.convert import resolve_sim
+
+    cfg = eval_cfg(demo_root, demo_root / "unused")
+    ep = read_split("r2r", cfg.episodes, DEMO_SPLIT, cfg.scenes).episodes[0]
+    sim = make_simulator(resolve_sim(cfg.sim))
+    sim.open_scene(ep.scene_path)
+    try:
+        got = {}
+        for strategy in ("first", "chunk", "chain"):
+            tr = run_episode(sim, ep, ForwardPolicy(steps=7), PromptConfig(), strategy=strategy)
+            got[strategy] = (tr.actions, tr.queries, tr.stop_called, len(tr.positions))
+        capped = run_episode(sim, ep, ForwardPolicy(steps=50), PromptConfig(), max_steps=5)
+    finally:
+        sim.close()
+    assert got["first"] == ([3] * 7 + [0], 8, True, 9)
+    assert got["chunk"] == ([3] * 7 + [0], 2, True, 9)  # chunks predicted at steps 0 and 4
+    assert got["chain"] == got["first"]
+    assert capped.actions == [3] * 5 and not capped.stop_called  # a timeout, not a STOP
