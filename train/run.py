@@ -1,0 +1,421 @@
+"""``pipeline run train``: LoRA fine-tune a text encoder with four action heads on samples shards.
+
+The loop is HF ``Trainer`` (evaluation every ``eval_steps``, best checkpoint by validation step-0
+accuracy, resume from the last checkpoint, activation checkpointing), so ``accelerate launch`` and
+``torchrun`` run the same code on many GPUs. Every check of the inputs (model path, labels, empty splits,
+prompts the frames cannot render, prompts that cannot fit) happens before the first training step.
+
+Output dir: adapter + heads (``adapter_model.safetensors``, ``adapter_config.json``), ``tokenizer/``,
+``train_config.json`` (resolved config, its hash, the resolved model source), ``label_map.json``,
+``lengths.json`` (tokens per prompt, truncation counts), ``metrics.json``, ``curves.png`` and the Trainer
+checkpoints under ``checkpoints/``. A finished output dir is not retrained; a different config refuses it.
+"""
+
+from __future__ import annotations
+
+import inspect
+import json
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+
+from pipeline.config import config_hash, to_dict
+from pipeline.errors import PipelineError
+from pipeline.obs.actions import ACTION_NAMES
+from pipeline.obs.prompt import PromptConfig, prompt_config_from_dict
+from pipeline.shards import write_json_atomic
+
+CONFIG_FILE = "train_config.json"
+
+
+@dataclass
+class LoraSettings:
+    """LoRA on the attention projections (q / k / v / o unless ``target_modules`` names others)."""
+
+    r: int = 16
+    alpha: int = 32
+    dropout: float = 0.05
+    target_modules: list[str] = field(default_factory=list)
+    layers: list[int] = field(default_factory=list)
+    """Encoder layer indices that get LoRA (empty: all); negative counts from the top (-1: last)."""
+
+
+@dataclass
+class TrainConfig:
+    """The ``[train]`` table. Defaults are the paper's real config (Qwen3-Embedding-0.6B on GPUs)."""
+
+    data: list[Path] = field(default_factory=lambda: [Path("out/demo/convert")])
+    """Convert / augment output dirs (each with samples/ and, for rendering, frames/)."""
+    out: Path = Path("out/train")
+    train_split: str = "train"
+    eval_splits: list[str] = field(default_factory=lambda: ["val_unseen"])
+    """Validation splits; the first one selects the best checkpoint, all get metrics."""
+    model: str = "Qwen/Qwen3-Embedding-0.6B"
+    """Hub id, local dir, or ``package:<module>`` (a package that ships a model dir)."""
+    pooling: Literal["last_token", "mean", "cls"] = "last_token"
+    head: Literal["linear", "mlp"] = "linear"
+    head_hidden: int = 0
+    """Hidden width of the ``mlp`` head (0: the encoder's hidden size)."""
+    head_dropout: float = 0.1
+    max_length: int = 4096
+    """Token budget per prompt (capped by the encoder's position table)."""
+    lora: LoraSettings = field(default_factory=LoraSettings)
+    prompt: PromptConfig | None = None
+    """None: train on the stored prompts. A table: use stored prompts if they were rendered with exactly
+    this config, else render from the frames shards."""
+    noise: dict[str, Any] = field(default_factory=dict)
+    """Training-time observation noise (``NoiseConfig`` fields); non-empty implies rendering."""
+    fresh_noise: bool = False
+    """Draw new noise every epoch (else one fixed draw per sample)."""
+    noise_seed: int = 0
+    class_weights: Literal["balanced", "none"] = "balanced"
+    class_weight_clamp: list[float] = field(default_factory=lambda: [0.1, 10.0])
+    """[min, max] for the balanced weights; [] for no clamp."""
+    learning_rate: float = 2e-4
+    weight_decay: float = 0.0
+    lr_scheduler: str = "linear"
+    warmup_steps: int = 0
+    epochs: float = 10.0
+    max_steps: int = -1
+    batch_size: int = 8
+    eval_batch_size: int = 16
+    grad_accum: int = 1
+    eval_steps: int = 500
+    logging_steps: int = 10
+    save_total_limit: int = 2
+    precision: Literal["auto", "bf16", "fp16", "fp32"] = "auto"
+    """auto: bf16 on a GPU that supports it, else fp16 on GPU, fp32 on CPU."""
+    gradient_checkpointing: bool = False
+    seed: int = 0
+    num_workers: int = 0
+    max_train_samples: int = 0
+    """Train on N samples drawn with ``seed`` (0: all); for quick runs."""
+    max_eval_samples: int = 0
+    """Score each validation split on N of its samples drawn with ``seed`` (0: all), during training and
+    for metrics.json; the count is recorded there."""
+    length_stats_samples: int = 2000
+    """Samples per split measured for the length report before training (0: all)."""
+
+    def __post_init__(self) -> None:
+        for name in (
+            "batch_size",
+            "eval_batch_size",
+            "grad_accum",
+            "eval_steps",
+            "logging_steps",
+            "max_length",
+        ):
+            if getattr(self, name) < 1:
+                raise PipelineError(f"train.{name}: expected an integer >= 1, got {getattr(self, name)}")
+        if not self.eval_splits:
+            raise PipelineError("train.eval_splits: at least one validation split is needed")
+        if self.class_weight_clamp and (
+            len(self.class_weight_clamp) != 2
+            or not 0 < self.class_weight_clamp[0] <= self.class_weight_clamp[1]
+        ):
+            raise PipelineError(
+                f"train.class_weight_clamp: expected [] or [min, max], got {self.class_weight_clamp}"
+            )
+        if not self.data:
+            raise PipelineError("train.data: no input directory")
+
+
+def precision_flags(precision: str) -> dict[str, bool]:
+    """The ``bf16`` / ``fp16`` flags of TrainingArguments for ``train.precision``."""
+    import torch
+
+    cuda = torch.cuda.is_available()
+    if precision == "auto":
+        precision = ("bf16" if torch.cuda.is_bf16_supported() else "fp16") if cuda else "fp32"
+    if precision in ("bf16", "fp16") and not cuda:
+        raise PipelineError(f"train.precision: {precision!r} needs a GPU; none is visible (use 'fp32')")
+    return {"bf16": precision == "bf16", "fp16": precision == "fp16"}
+
+
+def training_arguments(**kwargs: Any) -> Any:
+    """``TrainingArguments`` under the names the installed transformers uses: 4.x spells two of them
+    ``evaluation_strategy`` / ``gradient_checkpointing``, 5.x ``eval_strategy`` /
+    ``activation_checkpointing``."""
+    from transformers import TrainingArguments
+
+    params = inspect.signature(TrainingArguments.__init__).parameters
+    renames = {"eval_strategy": "evaluation_strategy", "activation_checkpointing": "gradient_checkpointing"}
+    for new, old in renames.items():
+        if new in kwargs and new not in params and old in params:
+            kwargs[old] = kwargs.pop(new)
+    return TrainingArguments(**kwargs)
+
+
+def _stored_matches(cfg: TrainConfig, stored: list[dict[str, Any] | None]) -> bool:
+    """Stored prompts serve when no prompt / noise is requested, or the request equals every input's
+    convert-time prompt config."""
+    if cfg.noise:
+        return False
+    if cfg.prompt is None:
+        return True
+    want = to_dict(cfg.prompt)
+    return all(s is not None and {**to_dict(PromptConfig()), **s} == want for s in stored)
+
+
+def _console(progress: bool) -> Any:
+    from rich.console import Console
+
+    return Console(stderr=True, quiet=not progress)
+
+
+def run(cfg: TrainConfig, *, progress: bool = True, callbacks: list[Any] | None = None) -> dict[str, Any]:
+    """Train, select the best checkpoint, save it, score it; returns the summary (also in metrics.json)."""
+    from train.data import (
+        ChunkCollator,
+        FrameStore,
+        PromptDataset,
+        PromptEncoder,
+        load_samples,
+        stored_prompt_config,
+    )
+    from train.model import balanced_class_weights, load_tokenizer, resolve_model_source
+
+    console = _console(progress)
+    out = Path(cfg.out)
+    chash = config_hash(cfg)
+    cfg_path = out / CONFIG_FILE
+    if cfg_path.is_file():
+        try:
+            prev = json.loads(cfg_path.read_text(encoding="utf-8"))
+        except json.JSONDecodeError:
+            raise PipelineError(f"{cfg_path}: unreadable; remove {out} to start over") from None
+        if prev.get("config_hash") != chash:
+            raise PipelineError(
+                f"{out}: holds a train run with config hash {prev.get('config_hash')}, this config hashes to "
+                f"{chash}; use another train.out or remove it"
+            )
+        if (out / "metrics.json").is_file():
+            summary = json.loads((out / "metrics.json").read_text(encoding="utf-8"))["summary"]
+            return {**summary, "skipped": "already trained with this config"}
+
+    # --- every input check, before anything heavy ---
+    source = resolve_model_source(cfg.model)
+    tokenizer = load_tokenizer(source, cfg.pooling)
+    cache = out / ".cache"
+    train_ds = load_samples(cfg.data, cfg.train_split, cache)
+    if cfg.max_train_samples and cfg.max_train_samples < len(train_ds):
+        pick = np.random.default_rng(cfg.seed).choice(len(train_ds), cfg.max_train_samples, replace=False)
+        train_ds = train_ds.select(np.sort(pick).tolist()).flatten_indices()
+    eval_sets = {s: load_samples(cfg.data, s, cache) for s in cfg.eval_splits}
+    stored = stored_prompt_config(cfg.data)
+    use_stored = _stored_matches(cfg, stored)
+    prompt_cfg = cfg.prompt
+    if prompt_cfg is None:
+        known = [s for s in stored if s is not None]
+        prompt_cfg = prompt_config_from_dict(known[0], "convert manifest: prompt") if known else None
+    noise = None
+    if cfg.noise:
+        from pipeline.config import from_dict
+        from pipeline.obs.noise import NoiseConfig
+
+        noise = from_dict(NoiseConfig, cfg.noise, "train.noise")
+    frames = None
+    if not use_stored:
+        if prompt_cfg is None:
+            raise PipelineError(
+                "train.prompt: the inputs' manifests record no prompt config to render; set [train.prompt]"
+            )
+        frames = FrameStore(cfg.data, [cfg.train_split, *cfg.eval_splits], sorted(prompt_cfg.resolutions()))
+
+    from transformers import AutoConfig
+
+    max_positions = (
+        getattr(AutoConfig.from_pretrained(source), "max_position_embeddings", None) or cfg.max_length
+    )
+    max_length = min(cfg.max_length, int(max_positions))
+    encoder = PromptEncoder(tokenizer, max_length)
+
+    def dataset(samples: Any, fresh: bool) -> PromptDataset:
+        return PromptDataset(
+            samples,
+            encoder,
+            prompt=None if use_stored else prompt_cfg,
+            frames=frames,
+            noise=noise,
+            noise_seed=cfg.noise_seed,
+            fresh_noise=fresh,
+        )
+
+    train_set = dataset(train_ds, cfg.fresh_noise)
+    eval_full = {s: dataset(ds, False) for s, ds in eval_sets.items()}
+    lengths = {
+        s: d.length_report(cfg.length_stats_samples, cfg.seed)
+        for s, d in {cfg.train_split: train_set, **eval_full}.items()
+    }
+    console.rule("[bold]train[/]: tokens per prompt (before training)")
+    for split, rep in lengths.items():
+        t = rep["tokens_per_prompt"]
+        console.print(
+            f"{split}: {rep['measured']}/{rep['of']} prompts, tokens mean {t['mean']} p95 {t['p95']} "
+            f"max {t['max']}; "
+            f"truncated {rep['truncated']} ({100 * rep['truncated_fraction']:.1f}%), max_length {max_length}"
+        )
+    train_labels = train_set.labels
+    weights = None
+    if cfg.class_weights == "balanced":
+        weights = balanced_class_weights(train_labels, clamp=cfg.class_weight_clamp)
+
+    # --- model + trainer ---
+    import torch
+    from transformers import Trainer, TrainerCallback
+    from transformers.trainer_utils import get_last_checkpoint
+
+    from train.metrics import chunk_metrics, majority_classes, plot_curves, trainer_metrics
+    from train.model import build_policy
+
+    model = build_policy(
+        source,
+        pooling=cfg.pooling,
+        head=cfg.head,
+        head_hidden=cfg.head_hidden,
+        head_dropout=cfg.head_dropout,
+        lora_r=cfg.lora.r,
+        lora_alpha=cfg.lora.alpha,
+        lora_dropout=cfg.lora.dropout,
+        target_modules=cfg.lora.target_modules,
+        lora_layers=cfg.lora.layers,
+        seed=cfg.seed,
+    )
+    model.set_class_weights(weights)
+
+    def subset(ds: PromptDataset) -> Any:
+        if not cfg.max_eval_samples or cfg.max_eval_samples >= len(ds):
+            return ds
+        idx = np.sort(np.random.default_rng(cfg.seed).choice(len(ds), cfg.max_eval_samples, replace=False))
+        return torch.utils.data.Subset(ds, idx.tolist())
+
+    selection = cfg.eval_splits[0]
+    eval_set = subset(eval_full[selection])
+
+    steps_per_epoch = -(-len(train_set) // (cfg.batch_size * cfg.grad_accum))
+    total_steps = cfg.max_steps if cfg.max_steps > 0 else int(np.ceil(steps_per_epoch * cfg.epochs))
+    eval_steps = max(1, min(cfg.eval_steps, total_steps))
+    args = training_arguments(
+        output_dir=str(out / "checkpoints"),
+        per_device_train_batch_size=cfg.batch_size,
+        per_device_eval_batch_size=cfg.eval_batch_size,
+        gradient_accumulation_steps=cfg.grad_accum,
+        learning_rate=cfg.learning_rate,
+        weight_decay=cfg.weight_decay,
+        lr_scheduler_type=cfg.lr_scheduler,
+        warmup_steps=cfg.warmup_steps,
+        num_train_epochs=cfg.epochs,
+        max_steps=cfg.max_steps,
+        eval_strategy="steps",
+        eval_steps=eval_steps,
+        save_strategy="steps",
+        save_steps=eval_steps,
+        save_total_limit=cfg.save_total_limit,
+        load_best_model_at_end=True,
+        metric_for_best_model="step0_accuracy",
+        greater_is_better=True,
+        logging_steps=cfg.logging_steps,
+        activation_checkpointing=cfg.gradient_checkpointing,
+        seed=cfg.seed,
+        data_seed=cfg.seed,
+        dataloader_num_workers=cfg.num_workers,
+        dataloader_pin_memory=torch.cuda.is_available(),
+        label_names=["labels"],
+        remove_unused_columns=False,
+        report_to="none",
+        disable_tqdm=not progress,
+        **precision_flags(cfg.precision),
+    )
+
+    resolved = {
+        "stage": "train",
+        "config_hash": chash,
+        "config": to_dict(cfg),
+        # A package model is re-resolved where the output is loaded; a local dir or hub id is kept as is.
+        "model_source": cfg.model if cfg.model.startswith("package:") else source,
+        "max_length": max_length,
+        "prompt": to_dict(prompt_cfg) if prompt_cfg is not None else None,
+        "prompt_source": "stored" if use_stored else "rendered",
+        "class_weights": None if weights is None else [float(w) for w in weights],
+    }
+    if args.should_save:  # the main process of a multi-GPU run
+        out.mkdir(parents=True, exist_ok=True)
+        write_json_atomic(cfg_path, resolved)
+        write_json_atomic(out / "label_map.json", {str(i): n for i, n in enumerate(ACTION_NAMES)})
+        write_json_atomic(out / "lengths.json", lengths)
+        tokenizer.save_pretrained(str(out / "tokenizer"))
+
+    class EpochCallback(TrainerCallback):
+        """Fresh noise per epoch: tell the dataset which epoch starts."""
+
+        def on_epoch_begin(self, args: Any, state: Any, control: Any, **kwargs: Any) -> None:
+            train_set.set_epoch(int(state.epoch or 0))
+
+    trainer = Trainer(
+        model=model,
+        args=args,
+        data_collator=ChunkCollator(tokenizer),
+        train_dataset=train_set,
+        eval_dataset=eval_set,
+        compute_metrics=trainer_metrics,
+        callbacks=[EpochCallback(), *(callbacks or [])],
+    )
+    if not progress:
+        from transformers.trainer_callback import PrinterCallback
+
+        trainer.remove_callback(PrinterCallback)  # it prints log dicts to stdout, which --json owns
+    last = get_last_checkpoint(str(out / "checkpoints")) if (out / "checkpoints").is_dir() else None
+    if last:
+        console.print(f"resuming from {last}")
+    t0 = time.perf_counter()
+    result = trainer.train(resume_from_checkpoint=last)
+    train_seconds = time.perf_counter() - t0
+    if args.should_save:
+        model.save_pretrained(str(out))
+
+    # --- scoring the selected model on every validation split ---
+    majority = majority_classes(train_labels)
+    split_metrics = {}
+    for split, ds in eval_full.items():
+        pred = trainer.predict(subset(ds))
+        logits = pred.predictions[0] if isinstance(pred.predictions, tuple) else pred.predictions
+        split_metrics[split] = chunk_metrics(
+            np.asarray(logits).argmax(-1), np.asarray(pred.label_ids), majority
+        )
+    sel = split_metrics[selection]
+    summary = {
+        "out": str(out),
+        "model": cfg.model,
+        "prompt_source": resolved["prompt_source"],
+        "train_samples": len(train_set),
+        "steps": int(trainer.state.global_step),
+        "best_checkpoint": trainer.state.best_model_checkpoint,
+        "selection_split": selection,
+        "val_step0_accuracy": sel["step0_accuracy"],
+        "val_majority_step0_accuracy": sel["majority_baseline"]["step0_accuracy"],
+        "val_chunk_exact_match": sel["chunk_exact_match"],
+        "train_samples_per_second": round(float(result.metrics.get("train_samples_per_second", 0.0)), 2),
+        "train_seconds": round(train_seconds, 1),
+        "device": str(trainer.args.device),
+        "truncated_train_prompts": lengths[cfg.train_split]["truncated"],
+        "train_tokens_mean": lengths[cfg.train_split]["tokens_per_prompt"]["mean"],
+    }
+    if not args.should_save:
+        return summary
+    plot_curves(trainer.state.log_history, out / "curves.png", sel["majority_baseline"]["step0_accuracy"])
+    write_json_atomic(
+        out / "metrics.json",
+        {
+            "summary": summary,
+            "splits": split_metrics,
+            "class_weights": resolved["class_weights"],
+            "train_label_counts": np.bincount(train_labels.reshape(-1), minlength=len(ACTION_NAMES)).tolist(),
+            "lengths": lengths,
+            "train": {k: v for k, v in result.metrics.items() if isinstance(v, (int, float))},
+            "log_history": trainer.state.log_history,
+        },
+    )
+    return summary
