@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import time
 from typing import Any
 
 from rich.console import Console
@@ -47,3 +48,41 @@ def print_summary(summary: Any) -> None:
     console.print(table)
     if isinstance(summary.get("table"), str):
         print(summary["table"])
+
+
+class RateProgress:
+    """A rich progress bar with items/s and ETA for a stage's work units, or nothing when disabled.
+
+    ``tick(n)`` is what executors call as work finishes (``run_tasks(on_tick=...)``)."""
+
+    def __init__(self, label: str, unit: str, total: int, enabled: bool = True, digits: int = 1) -> None:
+        self.bar = None
+        self.unit, self.digits = unit, digits
+        if not (enabled and total):
+            return
+        from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+
+        self.bar = Progress(
+            TextColumn(f"[bold]{label}[/]"),
+            BarColumn(),
+            TextColumn(f"{{task.completed}}/{{task.total}} {unit}"),
+            TextColumn("{task.fields[rate]}"),
+            TimeElapsedColumn(),
+            TextColumn("ETA"),
+            TimeRemainingColumn(),
+            console=console,
+        )
+        self.task = self.bar.add_task(label, total=total, rate="")
+        self.bar.start()
+        self.t0 = time.perf_counter()
+        self.done = 0
+
+    def tick(self, n: int) -> None:
+        if self.bar is not None:
+            self.done += n
+            rate = self.done / max(time.perf_counter() - self.t0, 1e-9)
+            self.bar.update(self.task, advance=n, rate=f"{rate:.{self.digits}f} {self.unit}/s")
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.stop()

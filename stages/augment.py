@@ -45,6 +45,7 @@ from pipeline.executors import run_tasks
 from pipeline.obs.grids import Frame, Grid
 from pipeline.obs.noise import NoiseConfig, apply_noise
 from pipeline.obs.prompt import PromptConfig, prompt_config_from_dict, render_prompt
+from pipeline.report import RateProgress
 from pipeline.shards import (
     SAMPLES_SCHEMA,
     SCHEMA_VERSION,
@@ -499,40 +500,6 @@ def _package_version() -> str:
         return "unknown"
 
 
-class _Progress:
-    """Rows/s over the samples shards being written (or nothing)."""
-
-    def __init__(self, enabled: bool, total: int) -> None:
-        self.bar = None
-        if enabled and total:
-            from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
-
-            from pipeline.report import console
-
-            self.bar = Progress(
-                TextColumn("[bold]augment[/]"),
-                BarColumn(),
-                MofNCompleteColumn(),
-                TextColumn("source rows  {task.fields[rate]}"),
-                TimeElapsedColumn(),
-                console=console,
-            )
-            self.task = self.bar.add_task("augment", total=total, rate="")
-            self.bar.start()
-            self.t0 = time.perf_counter()
-            self.done = 0
-
-    def tick(self, n: int) -> None:
-        if self.bar is not None:
-            self.done += n
-            rate = self.done / max(time.perf_counter() - self.t0, 1e-9)
-            self.bar.update(self.task, advance=n, rate=f"{rate:.0f} rows/s")
-
-    def close(self) -> None:
-        if self.bar is not None:
-            self.bar.stop()
-
-
 def _instructions(shards: Sequence[InputShard]) -> list[tuple[str, str]]:
     """(instruction, language) of every row of ``shards``, de-duplicated, in first-seen order."""
     seen: dict[str, str] = {}
@@ -631,7 +598,8 @@ def run(
         tasks.append(ShardTask(s, out, job_hash, cfg, prompt_cfg, tuple(frames), variants, source, augment))
     for f in todo_frames:
         _copy_shard(f, out, job_hash)
-    bar = _Progress(progress, sum(pq.ParquetFile(s.path).metadata.num_rows for s in todo_samples))
+    total = sum(pq.ParquetFile(s.path).metadata.num_rows for s in todo_samples)
+    bar = RateProgress("augment", "rows", total, progress, digits=0)
     try:
         run_tasks(augment_shard, tasks, executor=executor, jobs=jobs, address=address, on_tick=bar.tick)
     finally:

@@ -32,6 +32,7 @@ from pipeline.errors import PipelineError
 from pipeline.executors import run_tasks
 from pipeline.obs.actions import Action, action_chunk
 from pipeline.obs.prompt import PromptConfig, frame_steps, render_prompt
+from pipeline.report import RateProgress
 from pipeline.shards import (
     SAMPLES_SCHEMA,
     SCHEMA_VERSION,
@@ -576,42 +577,6 @@ def _card_configs(splits: list[str]) -> dict[str, list[str]]:
     return {"samples": splits, "frames": splits}
 
 
-class _Progress:
-    """A rich progress bar with episodes/s and ETA, or nothing."""
-
-    def __init__(self, enabled: bool, total: int) -> None:
-        self.bar = None
-        if enabled and total:
-            from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
-
-            from pipeline.report import console
-
-            self.bar = Progress(
-                TextColumn("[bold]convert[/]"),
-                BarColumn(),
-                TextColumn("{task.completed}/{task.total} episodes"),
-                TextColumn("{task.fields[rate]}"),
-                TimeElapsedColumn(),
-                TextColumn("ETA"),
-                TimeRemainingColumn(),
-                console=console,
-            )
-            self.task = self.bar.add_task("convert", total=total, rate="")
-            self.bar.start()
-            self.t0 = time.perf_counter()
-            self.done = 0
-
-    def tick(self, n: int) -> None:
-        if self.bar is not None:
-            self.done += n
-            rate = self.done / max(time.perf_counter() - self.t0, 1e-9)
-            self.bar.update(self.task, advance=n, rate=f"{rate:.1f} ep/s")
-
-    def close(self) -> None:
-        if self.bar is not None:
-            self.bar.stop()
-
-
 def run(
     cfg: ConvertConfig,
     *,
@@ -689,7 +654,8 @@ def run(
             f"{removed} temp files removed"
         )
 
-    bar = _Progress(progress, sum(len(tr.episodes) for t in todo for tr in t.trajectories))
+    total = sum(len(tr.episodes) for t in todo for tr in t.trajectories)
+    bar = RateProgress("convert", "episodes", total, progress)
     timing: Counter[str] = Counter()
     t_work = time.perf_counter()
     try:
