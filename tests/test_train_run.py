@@ -201,3 +201,24 @@ def test_cli_runs_train_with_set_overrides(tmp_path, bert, corpus):
     assert bad.exit_code == 2 and "train.pooling" in bad.output
     cfg = load_stage_config(manifest, "train", TrainConfig, ["train.lora.r=4"])
     assert cfg.lora.r == 4 and cfg.lora.alpha == 32
+
+
+def test_head_learning_rate_puts_the_heads_in_their_own_group(tmp_path, bert, corpus):
+    from train.model import build_policy
+    from train.run import head_lr_optimizer
+
+    model = build_policy(str(bert), pooling="mean", head="mlp")
+    same = TrainConfig(data=[corpus], out=tmp_path / "a", model=str(bert), **FAST)
+    assert head_lr_optimizer(model, same) is None
+    cfg = TrainConfig(
+        data=[corpus], out=tmp_path / "b", model=str(bert), **{**FAST, "head_learning_rate": 5e-2}
+    )
+    opt = head_lr_optimizer(model, cfg)
+    trainable = {id(p) for p in model.parameters() if p.requires_grad}
+    lora, heads = opt.param_groups
+    assert (lora["lr"], heads["lr"]) == (1e-3, 5e-2)
+    assert {id(p) for g in (lora, heads) for p in g["params"]} == trainable
+    head_ids = {id(p) for n, p in model.named_parameters() if p.requires_grad and ".heads." in n}
+    assert {id(p) for p in heads["params"]} == head_ids and lora["params"]
+    with pytest.raises(PipelineError, match="head_learning_rate"):
+        TrainConfig(data=[corpus], out=tmp_path / "c", head_learning_rate=-1.0)

@@ -75,6 +75,8 @@ class TrainConfig:
     class_weight_clamp: list[float] = field(default_factory=lambda: [0.1, 10.0])
     """[min, max] for the balanced weights; [] for no clamp."""
     learning_rate: float = 2e-4
+    head_learning_rate: float = 0.0
+    """Learning rate of the heads (0: ``learning_rate``); fresh heads can take a larger step than LoRA."""
     weight_decay: float = 0.0
     lr_scheduler: str = "linear"
     warmup_steps: int = 0
@@ -121,6 +123,8 @@ class TrainConfig:
             )
         if not self.data:
             raise PipelineError("train.data: no input directory")
+        if self.head_learning_rate < 0:
+            raise PipelineError(f"train.head_learning_rate: expected >= 0, got {self.head_learning_rate}")
 
 
 def precision_flags(precision: str) -> dict[str, bool]:
@@ -147,6 +151,25 @@ def training_arguments(**kwargs: Any) -> Any:
         if new in kwargs and new not in params and old in params:
             kwargs[old] = kwargs.pop(new)
     return TrainingArguments(**kwargs)
+
+
+def head_lr_optimizer(model: Any, cfg: TrainConfig) -> Any:
+    """AdamW with the heads in their own group at ``head_learning_rate``; None (Trainer's own optimizer)
+    when that is unset. Trainer still builds the scheduler, which scales both groups alike."""
+    if not cfg.head_learning_rate:
+        return None
+    import torch
+
+    trainable = [(n, p) for n, p in model.named_parameters() if p.requires_grad]
+    heads = [p for n, p in trainable if ".heads." in n or n.startswith("heads.")]
+    rest = [p for n, p in trainable if not (".heads." in n or n.startswith("heads."))]
+    if not heads:
+        raise PipelineError("train.head_learning_rate: the model has no trainable head parameters")
+    groups = [
+        {"params": rest, "lr": cfg.learning_rate},
+        {"params": heads, "lr": cfg.head_learning_rate},
+    ]
+    return torch.optim.AdamW(groups, lr=cfg.learning_rate, weight_decay=cfg.weight_decay)
 
 
 def _stored_matches(cfg: TrainConfig, stored: list[dict[str, Any] | None]) -> bool:
@@ -357,6 +380,7 @@ def run(cfg: TrainConfig, *, progress: bool = True, callbacks: list[Any] | None 
     trainer = Trainer(
         model=model,
         args=args,
+        optimizers=(head_lr_optimizer(model, cfg), None),
         data_collator=ChunkCollator(tokenizer),
         train_dataset=train_set,
         eval_dataset=eval_set,
