@@ -24,7 +24,7 @@ from pipeline.errors import PipelineError
 from pipeline.obs.actions import ACTION_NAMES, NUM_ACTIONS
 from pipeline.obs.grids import Frame, Grid
 from pipeline.obs.prompt import PromptConfig, prompt_config_from_dict, render_prompt
-from pipeline.shards import SAMPLES_SCHEMA, load_manifest_json, shard_files, validate_schema
+from pipeline.shards import SAMPLES_SCHEMA, load_manifest_json, open_shard, shard_files
 
 PromptSource = Literal["auto", "stored", "frames"]
 
@@ -33,15 +33,7 @@ def read_rows(path: Path, expected: Any = None, columns: Sequence[str] | None = 
     """A shard's rows, read one row group at a time: pyarrow (26) cannot read a whole multi-group file
     with ``list<dictionary<string>>`` columns ("Nested data conversions not implemented for chunked
     array outputs"), which is how frames shards store their grids."""
-    import pyarrow as pa
-    import pyarrow.parquet as pq
-
-    try:
-        pf = pq.ParquetFile(path)
-    except (OSError, pa.ArrowInvalid) as exc:
-        raise PipelineError(f"{path}: not a readable Parquet file ({exc})") from None
-    if expected is not None:
-        validate_schema(pf.schema_arrow, expected, path)
+    pf = open_shard(path, expected)
     rows: list[dict[str, Any]] = []
     for i in range(pf.metadata.num_row_groups):
         rows += pf.read_row_group(i, columns=list(columns) if columns else None).to_pylist()

@@ -290,17 +290,22 @@ def _compatible(got: pa.DataType, want: pa.DataType) -> bool:
     return pa.types.is_floating(g) and pa.types.is_floating(w)
 
 
-def read_table(
-    path: Path, expected: pa.Schema | None = None, columns: Sequence[str] | None = None
-) -> pa.Table:
-    """Read a shard, validating its schema at the door."""
+def open_shard(path: Path, expected: pa.Schema | None = None) -> pq.ParquetFile:
+    """Open a shard, naming the file if it is not Parquet, and validate its schema at the door."""
     try:
         pf = pq.ParquetFile(path)
     except (OSError, pa.ArrowInvalid) as exc:
         raise PipelineError(f"{path}: not a readable Parquet file ({exc})") from None
     if expected is not None:
         validate_schema(pf.schema_arrow, expected, path)
-    return pf.read(columns=list(columns) if columns else None)
+    return pf
+
+
+def read_table(
+    path: Path, expected: pa.Schema | None = None, columns: Sequence[str] | None = None
+) -> pa.Table:
+    """Read a shard, validating its schema at the door."""
+    return open_shard(path, expected).read(columns=list(columns) if columns else None)
 
 
 def shard_files(out_dir: Path, kind: str, split: str | None = None) -> list[Path]:

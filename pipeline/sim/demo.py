@@ -353,6 +353,28 @@ def replay_deviation(sim: MeshSimulator, traj: dict[str, Any]) -> tuple[float, f
 # -------------------------------------------------------------------------------------------- files
 
 
+def _episode_record(
+    e: dict[str, Any], episode_id: Any, trajectory_id: Any, instruction: dict[str, Any]
+) -> dict:
+    """The fields R2R-CE and RxR-CE episodes share (ids are ints in R2R, strings in RxR)."""
+    t = e["traj"]
+    return {
+        "episode_id": episode_id,
+        "trajectory_id": trajectory_id,
+        "scene_id": e["scene_id"],
+        "start_position": t["start_position"],
+        "start_rotation": t["start_rotation"],
+        "info": {"geodesic_distance": t["geodesic_distance"]},
+        "goals": [{"position": t["goal"], "radius": SUCCESS_RADIUS}],
+        "instruction": instruction,
+        "reference_path": t["reference_path"],
+    }
+
+
+def _gt_record(t: dict[str, Any]) -> dict[str, Any]:
+    return {"actions": t["actions"], "forward_steps": t["forward_steps"], "locations": t["locations"]}
+
+
 def _r2r_files(root: Path, split_eps: dict[str, list[dict[str, Any]]]) -> None:
     words = sorted({w for eps in split_eps.values() for e in eps for w in _tokenize(e["text"])})
     itos = ["<PAD>", "<UNK>", *words]
@@ -371,27 +393,12 @@ def _r2r_files(root: Path, split_eps: dict[str, list[dict[str, Any]]]) -> None:
         for e in split_eps[split]:
             t = e["traj"]
             tokens = [stoi.get(w, 1) for w in _tokenize(e["text"])][:MAX_TOKENS]
-            episodes.append(
-                {
-                    "episode_id": e["episode_id"],
-                    "trajectory_id": e["trajectory_id"],
-                    "scene_id": e["scene_id"],
-                    "start_position": t["start_position"],
-                    "start_rotation": t["start_rotation"],
-                    "info": {"geodesic_distance": t["geodesic_distance"]},
-                    "goals": [{"position": t["goal"], "radius": SUCCESS_RADIUS}],
-                    "instruction": {
-                        "instruction_text": e["text"],
-                        "instruction_tokens": tokens + [0] * (MAX_TOKENS - len(tokens)),
-                    },
-                    "reference_path": t["reference_path"],
-                }
-            )
-            gt[str(e["episode_id"])] = {
-                "actions": t["actions"],
-                "forward_steps": t["forward_steps"],
-                "locations": t["locations"],
+            instruction = {
+                "instruction_text": e["text"],
+                "instruction_tokens": tokens + [0] * (MAX_TOKENS - len(tokens)),
             }
+            episodes.append(_episode_record(e, e["episode_id"], e["trajectory_id"], instruction))
+            gt[str(e["episode_id"])] = _gt_record(t)
         d = root / split
         _write_json_gz(d / f"{split}.json.gz", {"episodes": episodes, "instruction_vocab": vocab})
         _write_json_gz(d / f"{split}_gt.json.gz", gt)
@@ -410,31 +417,18 @@ def _rxr_files(root: Path, split_eps: dict[str, list[dict[str, Any]]]) -> None:
                     {"word": w, "start_time": round(0.4 * i, 2), "end_time": round(0.4 * i + 0.35, 2)}
                     for i, w in enumerate(words)
                 ]
-                episodes.append(
-                    {
-                        "episode_id": str(e["episode_id"]),
-                        "trajectory_id": str(e["trajectory_id"]),
-                        "scene_id": e["scene_id"],
-                        "start_position": t["start_position"],
-                        "start_rotation": t["start_rotation"],
-                        "info": {"geodesic_distance": t["geodesic_distance"]},
-                        "goals": [{"position": t["goal"], "radius": SUCCESS_RADIUS}],
-                        "instruction": {
-                            "instruction_id": str(e["instruction_id"]),
-                            "instruction_text": e["text"],
-                            "language": e["language"],
-                            "annotator_id": str(e["annotator_id"]),
-                            "edit_distance": e["edit_distance"],
-                            "timed_instruction": timed,
-                        },
-                        "reference_path": t["reference_path"],
-                    }
-                )
-                gt[str(e["episode_id"])] = {
-                    "actions": t["actions"],
-                    "forward_steps": t["forward_steps"],
-                    "locations": t["locations"],
+                instruction = {
+                    "instruction_id": str(e["instruction_id"]),
+                    "instruction_text": e["text"],
+                    "language": e["language"],
+                    "annotator_id": str(e["annotator_id"]),
+                    "edit_distance": e["edit_distance"],
+                    "timed_instruction": timed,
                 }
+                episodes.append(
+                    _episode_record(e, str(e["episode_id"]), str(e["trajectory_id"]), instruction)
+                )
+                gt[str(e["episode_id"])] = _gt_record(t)
             d = root / split
             _write_json_gz(d / f"{split}_{role}.json.gz", {"episodes": episodes})
             _write_json_gz(d / f"{split}_{role}_gt.json.gz", gt)
