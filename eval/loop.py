@@ -31,7 +31,7 @@ from pipeline.errors import PipelineError
 from pipeline.obs.actions import Action, to_action
 from pipeline.obs.colors import ColorTable
 from pipeline.obs.grids import Frame, extract_grids
-from pipeline.obs.prompt import PromptConfig, frame_steps, render_prompt
+from pipeline.obs.prompt import PromptConfig, frame_steps, previous_actions, render_prompt
 from pipeline.sim.base import Pose, Simulator
 
 Strategy = Literal["first", "chunk", "chain"]
@@ -105,7 +105,10 @@ def run_episode(
             )
             if query or record:
                 prompt = render_prompt(
-                    [frames[s] for s in frame_steps(t, prompt_cfg)], episode.instruction, prompt_cfg
+                    [frames[s] for s in frame_steps(t, prompt_cfg)],
+                    episode.instruction,
+                    prompt_cfg,
+                    previous_actions(trace.actions, t, prompt_cfg),
                 )
             trace.timings["render"].append(t1 - t0)
             trace.timings["sop"].append(time.perf_counter() - t1)

@@ -58,16 +58,21 @@ def frame_from_row(row: dict[str, Any], resolutions: Sequence[int], file: object
     return frame
 
 
-def load_frames(data: Path, split: str, resolutions: Sequence[int]) -> dict[str, dict[int, Frame]]:
-    """``frames_key -> step -> Frame`` for a split of a convert output."""
+def load_frames(
+    data: Path, split: str, resolutions: Sequence[int]
+) -> tuple[dict[str, dict[int, Frame]], dict[str, dict[int, int]]]:
+    """``frames_key -> step -> Frame`` and ``frames_key -> step -> action taken`` for a split of a
+    convert output."""
     files = shard_files(data, "frames", split)
     if not files:
         raise PipelineError(f"{data}/frames: no shards for split {split!r}")
     out: dict[str, dict[int, Frame]] = {}
+    taken: dict[str, dict[int, int]] = {}
     for f in files:
         for row in read_rows(f):
             out.setdefault(row["frames_key"], {})[int(row["step"])] = frame_from_row(row, resolutions, f)
-    return out
+            taken.setdefault(row["frames_key"], {})[int(row["step"])] = int(row["action"])
+    return out, taken
 
 
 def _needed_resolutions(cfg: PromptConfig) -> list[int]:
@@ -126,15 +131,20 @@ def load_samples(
     render = prompts == "frames" or (prompts == "auto" and not _stored_match(data, prompt_cfg, rows))
     texts: list[str]
     if render:
-        frames = load_frames(data, split, _needed_resolutions(prompt_cfg))
+        frames, taken = load_frames(data, split, _needed_resolutions(prompt_cfg))
         texts = []
         for r in rows:
             steps = frames.get(r["frames_key"])
-            if steps is None or any(s not in steps for s in r["frame_steps"]):
+            before = list(range(int(r["step"]) - prompt_cfg.prev_actions, int(r["step"])))
+            before = [s for s in before if s >= 0]
+            if steps is None or any(s not in steps for s in list(r["frame_steps"]) + before):
                 raise PipelineError(
                     f"{data}: sample {r['sample_id']}: frames {r['frames_key']} missing steps"
                 )
-            texts.append(render_prompt([steps[s] for s in r["frame_steps"]], r["instruction"], prompt_cfg))
+            actions = [taken[r["frames_key"]][s] for s in before]
+            texts.append(
+                render_prompt([steps[s] for s in r["frame_steps"]], r["instruction"], prompt_cfg, actions)
+            )
     else:
         texts = [r["prompt"] for r in rows]
     chunks = np.asarray([r["actions"] for r in rows], dtype=np.int64)

@@ -98,6 +98,11 @@ def inspect_sample(out_dir: str | Path, sample_id: str | None = None, png: str |
     prompt = row["prompt"]
     source = "stored"
     if prompt is None:
+        if cfg.prev_actions:
+            raise PipelineError(
+                f"{out}: sample {row['sample_id']} has no stored prompt and its config shows previous "
+                "actions; inspect renders grids only (use pipeline run convert with write_prompt = true)"
+            )
         prompt = render_prompt(seq, row["instruction"], cfg)
         source = "rendered from frames (stored without prompt)"
     acts = ", ".join(f"{a} {ACTION_NAMES[a]}" for a in row["actions"])

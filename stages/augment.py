@@ -313,6 +313,12 @@ class _Deriver:
         variants: dict[str, list[str]],
         source: str,
     ) -> None:
+        if prompt_cfg.prev_actions and cfg.write_prompt:
+            raise PipelineError(
+                f"augment: prompt config prev_actions={prompt_cfg.prev_actions}: re-rendering prompts that "
+                "show previous actions is not supported here; train renders them from the frames shards "
+                "(set augment.write_prompt = false, or train.prompt)"
+            )
         self.cfg = cfg
         self.prompt_cfg = prompt_cfg
         self.frames = frames

@@ -31,7 +31,7 @@ from pipeline.episodes import Episode, Skipped, read_split
 from pipeline.errors import PipelineError
 from pipeline.executors import run_tasks
 from pipeline.obs.actions import Action, action_chunk
-from pipeline.obs.prompt import PromptConfig, frame_steps, render_prompt
+from pipeline.obs.prompt import PromptConfig, frame_steps, previous_actions, render_prompt
 from pipeline.report import RateProgress
 from pipeline.shards import (
     SAMPLES_SCHEMA,
@@ -396,7 +396,15 @@ def _samples_table(traj: Trajectory, rep: _Replay, cfg: ConvertConfig) -> tuple[
     steps = [frame_steps(t, cfg.prompt) for t in range(n)]
     templates: list[str | None] = [None] * n
     if cfg.write_prompt:
-        templates = [render_prompt([rep.frames[s] for s in fs], _SENTINEL, cfg.prompt) for fs in steps]
+        templates = [
+            render_prompt(
+                [rep.frames[s] for s in fs],
+                _SENTINEL,
+                cfg.prompt,
+                previous_actions(rep.actions, t, cfg.prompt),
+            )
+            for t, fs in enumerate(steps)
+        ]
     chunks = [action_chunk(rep.actions, t) for t in range(n)]
     cols: dict[str, list] = defaultdict(list)
     for ep in traj.episodes:

@@ -323,3 +323,40 @@ def test_strategies_query_the_policy_as_documented(demo_root: Path) -> None:
     assert got["chunk"] == ([3] * 7 + [0], 2, True, 9)  # chunks predicted at steps 0 and 4
     assert got["chain"] == got["first"]
     assert capped.actions == [3] * 5 and not capped.stop_called  # a timeout, not a STOP
+
+
+@pytest.mark.slow
+def test_previous_actions_agree_between_eval_train_and_offline(demo_root: Path, demo_convert: Path) -> None:
+    """The demo's train prompt (previous actions shown): eval's closed-loop replay, train's rendering
+    from the frames shards and offline eval's rendering give the same text at every step."""
+    from eval.offline import load_samples as offline_samples
+    from pipeline.sim import make_simulator
+    from stages.convert import ConvertConfig, resolve_sim
+    from train.data import FrameStore, PromptDataset
+    from train.data import load_samples as train_samples
+    from train.run import TrainConfig
+
+    ccfg = load_stage_config(DEMO_MANIFEST, "convert", ConvertConfig, demo_overrides(demo_root, demo_convert))
+    pcfg = load_stage_config(DEMO_MANIFEST, "train", TrainConfig).prompt
+    assert pcfg is not None and pcfg.prev_actions == 3
+    split = ccfg.splits[-1]
+    ep = read_split("r2r", ccfg.episodes, split, ccfg.scenes).episodes[0]
+    sim = make_simulator(resolve_sim(ccfg.sim))
+    try:
+        sim.open_scene(ep.scene_path)
+        trace = run_episode(sim, ep, OraclePolicy(), pcfg, resolutions=ccfg.resolutions, record=True)
+    finally:
+        sim.close()
+    ds = train_samples([demo_convert], split)
+    rows = [i for i, sid in enumerate(ds["sample_id"]) if sid.startswith(f"{split}/{ep.episode_id}/")]
+    frames = FrameStore([demo_convert], [split], pcfg.resolutions())
+    train = PromptDataset(ds, None, prompt=pcfg, frames=frames)
+    texts = {int(ds[i]["step"]): train.text(i) for i in rows}
+    assert len(texts) == len(trace.prompts) and "previous actions: none, none, none" in texts[0]
+    assert [texts[t] for t in range(len(texts))] == trace.prompts
+    offline, _, _, ids = offline_samples(demo_convert, split, pcfg, "frames", limit=len(rows) + 200)
+    by_id = dict(zip(ids, offline, strict=True))
+    shared = [i for i in rows if ds[i]["sample_id"] in by_id]
+    assert shared
+    for i in shared:
+        assert by_id[ds[i]["sample_id"]] == texts[int(ds[i]["step"])]

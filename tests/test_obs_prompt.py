@@ -16,7 +16,13 @@ from typer.testing import CliRunner
 from pipeline.cli import app
 from pipeline.errors import PipelineError
 from pipeline.obs.grids import Grid, frame_from_json
-from pipeline.obs.prompt import PromptConfig, frame_steps, prompt_from_json, render_prompt
+from pipeline.obs.prompt import (
+    PromptConfig,
+    frame_steps,
+    previous_actions,
+    prompt_from_json,
+    render_prompt,
+)
 
 LISTING = Path(__file__).parent / "data" / "paper_example_prompt.txt"
 CELL = re.compile(r"\[(\d+),(\d+)\]: depth=([0-9.]+), semantic=(\S+), color=(\S+)")
@@ -155,6 +161,25 @@ def test_compact_style_is_short_and_complete() -> None:
     assert lines[0] == "task: walk to the kitchen"
     assert [ln.split(":")[0] for ln in lines[1:]] == ["t0 4x4", "t-1 2x2", "t-2 2x2"]
     assert lines[1].count("2.5 wall gray") == 16 and lines[2].count(" | ") == 1
+
+
+def test_previous_actions_line_in_every_style() -> None:
+    frames = [_frame(1.0), _frame(2.0)]
+    compact = PromptConfig(style="compact", current=2, short=2, n_short=1, n_long=0, prev_actions=3)
+    text = render_prompt(frames, "go", compact, previous_actions([3, 1, 3, 2], 4, compact))
+    assert text.splitlines()[-1] == "previous actions: turn left, move forward, turn right"
+    assert render_prompt(frames, "go", compact, []).endswith("previous actions: none, none, none\n")
+    assert previous_actions([3, 1, 3, 2], 1, compact) == [3]
+    paper = PromptConfig(prev_actions=2)
+    text = render_prompt(frames, "go", paper, [1, 3])
+    assert "\n### Previous Actions: turn_left, move_forward\n\n### Task Instruction: \ngo\n" in text
+    assert render_prompt(frames, "go", PromptConfig()) == render_prompt(frames, "go", PromptConfig(), [1, 3])
+    with pytest.raises(PipelineError, match="needs the agent's previous actions"):
+        render_prompt(frames, "go", paper)
+    with pytest.raises(PipelineError, match="unknown SOL-Nav action id 7"):
+        render_prompt(frames, "go", paper, [7])
+    with pytest.raises(PipelineError, match="prev_actions"):
+        PromptConfig(prev_actions=-1)
 
 
 def test_bad_inputs_name_the_problem(tmp_path: Path) -> None:

@@ -104,6 +104,23 @@ def test_stored_and_rendered_prompts_agree(corpus, tokenizer):
     assert rep["prompts"] == len(stored) and rep["truncated"] == 0 and rep["tokens_per_prompt"]["max"] <= 256
 
 
+def test_previous_actions_rendered_from_frames_equal_the_stored_prompts(tmp_path, tokenizer):
+    cfg = PromptConfig(style="compact", current=2, short=2, n_short=2, n_long=0, prev_actions=3)
+    data = write_corpus(tmp_path / "c", {"train": 3}, prompt=cfg)
+    ds = load_samples([data], "train")
+    enc = PromptEncoder(tokenizer, 256)
+    frames = FrameStore([data], ["train"], cfg.resolutions())
+    stored = PromptDataset(ds, enc, prompt=None)
+    rendered = PromptDataset(ds, enc, prompt=cfg, frames=frames)
+    for i in range(len(ds)):
+        assert stored.text(i) == rendered.text(i)
+    first = rendered.text(0).splitlines()[-1]
+    assert first == "previous actions: none, none, none"
+    row = ds[4]
+    taken = frames.actions_before(row["frames_key"], row["step"], 3)
+    assert len(taken) == min(3, row["step"]) and rendered.text(4).count("previous actions: ") == 1
+
+
 def test_rendering_with_another_style_and_history(corpus):
     ds = load_samples([corpus], "val_seen")
     cfg = PromptConfig(style="paper", current=6, short=4, n_short=2, long=2, n_long=3)

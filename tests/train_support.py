@@ -15,7 +15,7 @@ import pyarrow as pa
 from pipeline.config import to_dict
 from pipeline.obs.actions import action_chunk
 from pipeline.obs.grids import Grid
-from pipeline.obs.prompt import PromptConfig, frame_steps, render_prompt
+from pipeline.obs.prompt import PromptConfig, frame_steps, previous_actions, render_prompt
 from pipeline.shards import SAMPLES_SCHEMA, WriterOptions, frames_schema, shard_name, write_shard
 
 RESOLUTIONS = (6, 4, 2)
@@ -110,8 +110,12 @@ def write_corpus(
                 "frame_steps": steps,
                 "prompt": pa.array(
                     [
-                        render_prompt([frames[s] for s in fs], instruction, prompt) if write_prompt else None
-                        for fs in steps
+                        render_prompt(
+                            [frames[s] for s in fs], instruction, prompt, previous_actions(actions, t, prompt)
+                        )
+                        if write_prompt
+                        else None
+                        for t, fs in enumerate(steps)
                     ],
                     pa.string(),
                 ),

@@ -227,6 +227,7 @@ class FrameStore:
         depth: dict[int, list[np.ndarray]] = {n: [] for n in self.resolutions}
         codes: dict[tuple[str, int], list[np.ndarray]] = {}
         lookup: dict[str, int] = {}
+        taken: list[np.ndarray] = []
         files = [f for s in splits for f in _split_files(data_dirs, "frames", s)]
         if not files:
             raise PipelineError(
@@ -244,7 +245,7 @@ class FrameStore:
                     f"{f}: the requested prompt needs {n}x{n} grids (columns depth_{n}, semantic_{n}, "
                     f"color_{n}); these frames have resolutions {have}"
                 )
-            cols = ["frames_key", "step"] + [
+            cols = ["frames_key", "step", "action"] + [
                 f"{k}_{n}" for n in self.resolutions for k in ("depth", "semantic", "color")
             ]
             table = _read_frames(f, cols)
@@ -252,6 +253,7 @@ class FrameStore:
             steps = table.column("step").to_pylist()
             for i, (k, s) in enumerate(zip(keys, steps, strict=True)):
                 self.index[(k, int(s))] = rows + i
+            taken.append(table.column("action").to_numpy(zero_copy_only=False).astype(np.int64))
             for n in self.resolutions:
                 d = pc.list_flatten(table.column(f"depth_{n}")).to_numpy(zero_copy_only=False)
                 if d.size != len(table) * n * n:
@@ -271,6 +273,17 @@ class FrameStore:
         self.vocab = np.asarray(sorted(lookup, key=lookup.get), dtype=object)
         self.depth = {n: np.concatenate(v) for n, v in depth.items()}
         self.codes = {k: np.concatenate(v) for k, v in codes.items()}
+        self.action = np.concatenate(taken)
+
+    def actions_before(self, key: str, step: int, count: int) -> list[int]:
+        """The ``count`` actions taken just before ``step`` (fewer at the episode start), oldest first."""
+        out = []
+        for s in range(max(0, int(step) - count), int(step)):
+            try:
+                out.append(int(self.action[self.index[(key, s)]]))
+            except KeyError:
+                raise PipelineError(f"frames: no frame for frames_key {key!r} step {s}") from None
+        return out
 
     def frame(self, key: str, step: int) -> Frame:
         """The grids of one frame, as the prompt renderer takes them."""
@@ -353,7 +366,12 @@ class PromptDataset(torch.utils.data.Dataset):
             if self.fresh_noise:
                 seed += 1_000_003 * self.epoch
             frames = apply_noise(frames, self.noise, seed)
-        return render_prompt(frames, row["instruction"], self.prompt)
+        actions = None
+        if self.prompt.prev_actions:
+            actions = self.frames.actions_before(
+                row["frames_key"], int(row["step"]), self.prompt.prev_actions
+            )
+        return render_prompt(frames, row["instruction"], self.prompt, actions)
 
     def __getitem__(self, i: int) -> dict[str, Any]:
         ids, _ = self.encoder.encode(self.text(i), self.samples[int(i)]["sample_id"])

@@ -26,6 +26,7 @@ from pathlib import Path
 from typing import Any
 
 from pipeline.errors import PipelineError
+from pipeline.obs.actions import ACTION_NAMES, to_action
 from pipeline.obs.grids import Frame, Grid, downsample_grid, frame_from_json
 
 STYLES = ("paper", "solnav_code", "compact")
@@ -60,6 +61,10 @@ class PromptConfig:
     history_from: str = "pixels"
     """``pixels``: each grid as extracted (the paper); ``grid6``: every grid below 6x6 is downsampled
     from the frame's 6x6 grid, the current one included, as the reference code does."""
+    prev_actions: int = 0
+    """Not in the paper (0 = the paper's prompt): also show the last ``prev_actions`` actions the agent
+    took, oldest first (``none`` before the episode start). The agent knows its own actions when it runs,
+    so closed-loop eval renders them too; the grids alone do not show a 15-degree turn at 2x2."""
 
     def __post_init__(self) -> None:
         if self.style not in STYLES:
@@ -72,7 +77,7 @@ class PromptConfig:
             v = getattr(self, name)
             if not isinstance(v, int) or isinstance(v, bool) or v < 1:
                 raise PipelineError(f"prompt: field {name!r}: expected a positive integer, got {v!r}")
-        for name in ("n_short", "n_long"):
+        for name in ("n_short", "n_long", "prev_actions"):
             v = getattr(self, name)
             if not isinstance(v, int) or isinstance(v, bool) or v < 0:
                 raise PipelineError(f"prompt: field {name!r}: expected an integer >= 0, got {v!r}")
@@ -162,9 +167,36 @@ def _cells(grid: Grid, cfg: PromptConfig, compact: bool) -> list[list[str]]:
     return rows
 
 
-def render_prompt(frames: Sequence[Frame], instruction: str, cfg: PromptConfig | None = None) -> str:
+def previous_actions(actions: Sequence[int], t: int, cfg: PromptConfig) -> list[int]:
+    """The actions a prompt at step ``t`` shows (``cfg.prev_actions`` of them at most): ``actions[t-k:t]``
+    of the episode's action sequence (``actions[i]`` taken at step ``i``)."""
+    k = cfg.prev_actions
+    return [int(a) for a in actions[max(0, t - k) : t]] if k else []
+
+
+def _actions_text(actions: Sequence[int] | None, cfg: PromptConfig, compact: bool) -> str:
+    if actions is None:
+        raise PipelineError(
+            f"prompt: prev_actions={cfg.prev_actions} needs the agent's previous actions (actions=...)"
+        )
+    names = []
+    for i, a in enumerate(list(actions)[-cfg.prev_actions :]):
+        name = ACTION_NAMES[to_action(a, i)]
+        names.append(name.replace("_", " ") if compact else name)
+    names = ["none"] * (cfg.prev_actions - len(names)) + names
+    return ", ".join(names)
+
+
+def render_prompt(
+    frames: Sequence[Frame],
+    instruction: str,
+    cfg: PromptConfig | None = None,
+    actions: Sequence[int] | None = None,
+) -> str:
     """Render the prompt. ``frames`` oldest first, current last; fewer than ``cfg.n_frames`` are padded
-    by repeating the first, more are cut to the last ``cfg.n_frames``."""
+    by repeating the first, more are cut to the last ``cfg.n_frames``. ``actions``: the actions taken
+    before the current step, oldest first (used only when ``cfg.prev_actions`` > 0; see
+    :func:`previous_actions`)."""
     cfg = cfg or PromptConfig()
     if not isinstance(instruction, str):
         raise PipelineError(f"instruction: expected a str, got {type(instruction).__name__}")
@@ -187,6 +219,8 @@ def render_prompt(frames: Sequence[Frame], instruction: str, cfg: PromptConfig |
         for k, _, grid in reversed(blocks):
             rows = _cells(grid, cfg, compact=True)
             lines.append(f"t{k} {grid.n}x{grid.n}: " + " | ".join(", ".join(r) for r in rows))
+        if cfg.prev_actions:
+            lines.append("previous actions: " + _actions_text(actions, cfg, compact=True))
         return "\n".join(lines) + "\n"
     obs_header, task_header = _HEADERS[cfg.style]
     out = [SYSTEM_TEXT, obs_header, "\n\n"]
@@ -194,6 +228,8 @@ def render_prompt(frames: Sequence[Frame], instruction: str, cfg: PromptConfig |
         out.append(f"[Time Step {k}] {kind} Observation Grid:\n")
         out.extend("; ".join(r) + "\n" for r in _cells(grid, cfg, compact=False))
         out.append("\n")
+    if cfg.prev_actions:
+        out.append(f"### Previous Actions: {_actions_text(actions, cfg, compact=False)}\n\n")
     out += [task_header, "\n", instruction, "\n" if cfg.style == "paper" else ""]
     return "".join(out)
 
