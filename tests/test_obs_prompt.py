@@ -182,6 +182,31 @@ def test_previous_actions_line_in_every_style() -> None:
         PromptConfig(prev_actions=-1)
 
 
+def test_prompt_json_takes_previous_actions(tmp_path: Path) -> None:
+    doc = {
+        "instruction": "go",
+        "frames": [
+            {
+                "2": {
+                    "depth": [[1.0, 1.0], [1.0, 1.0]],
+                    "semantic": [["wall"] * 2] * 2,
+                    "color": [["gray"] * 2] * 2,
+                }
+            }
+        ],
+        "config": {"current": 2, "history": False, "prev_actions": 2},
+        "actions": [3, 2],
+    }
+    path = tmp_path / "p.json"
+    path.write_text(json.dumps(doc))
+    text = prompt_from_json(path, "compact")
+    assert text.endswith("previous actions: move forward, turn right\n")
+    doc["actions"] = "3"
+    path.write_text(json.dumps(doc))
+    with pytest.raises(PipelineError, match="p.json: field 'actions'"):
+        prompt_from_json(path, "compact")
+
+
 def test_bad_inputs_name_the_problem(tmp_path: Path) -> None:
     with pytest.raises(PipelineError, match="empty list"):
         render_prompt([], "go")

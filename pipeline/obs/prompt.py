@@ -235,10 +235,12 @@ def render_prompt(
 
 
 def prompt_from_json(path: str | Path, style: str = "paper") -> str:
-    """Render ``{"instruction": str, "frames": [{"<n>": grid}, ...], "config"?: {...}}`` from a file.
+    """Render ``{"instruction": str, "frames": [{"<n>": grid}, ...], "config"?: {...}, "actions"?: [...]}``
+    from a file.
 
     Frames are oldest first and need only the grid of the resolution each is shown at; the optional
-    ``config`` object sets :class:`PromptConfig` fields (``style`` comes from the argument).
+    ``config`` object sets :class:`PromptConfig` fields (``style`` comes from the argument); ``actions``
+    are the SOL-Nav ids taken before the current step (for ``prev_actions``).
     """
     p = Path(path)
     if not p.is_file():
@@ -260,7 +262,10 @@ def prompt_from_json(path: str | Path, style: str = "paper") -> str:
     try:
         cfg = prompt_config_from_dict({**settings, "style": style}, f"{p}: config")
         frames = [frame_from_json(f, f"{p}: frames[{i}]") for i, f in enumerate(doc["frames"])]
-        return render_prompt(frames, doc["instruction"], cfg)
+        actions = doc.get("actions")
+        if actions is not None and not isinstance(actions, list):
+            raise PipelineError("field 'actions': expected a list of SOL-Nav action ids (oldest first)")
+        return render_prompt(frames, doc["instruction"], cfg, actions)
     except PipelineError as exc:
         msg = str(exc)
         raise PipelineError(msg if msg.startswith(str(p)) else f"{p}: {msg}") from None
