@@ -23,7 +23,7 @@ import numpy as np
 from pipeline.errors import PipelineError
 from pipeline.obs.actions import ACTION_NAMES, NUM_ACTIONS
 from pipeline.obs.grids import Frame, Grid
-from pipeline.obs.prompt import PromptConfig, prompt_config_from_dict, render_prompt
+from pipeline.obs.prompt import PromptConfig, action_steps, prompt_config_from_dict, render_prompt
 from pipeline.shards import SAMPLES_SCHEMA, load_manifest_json, open_shard, shard_files
 
 PromptSource = Literal["auto", "stored", "frames"]
@@ -135,8 +135,7 @@ def load_samples(
         texts = []
         for r in rows:
             steps = frames.get(r["frames_key"])
-            before = list(range(int(r["step"]) - prompt_cfg.prev_actions, int(r["step"])))
-            before = [s for s in before if s >= 0]
+            before = action_steps(int(r["step"]), prompt_cfg)
             if steps is None or any(s not in steps for s in list(r["frame_steps"]) + before):
                 raise PipelineError(
                     f"{data}: sample {r['sample_id']}: frames {r['frames_key']} missing steps"

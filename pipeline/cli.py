@@ -156,7 +156,11 @@ def demo(
 
 @app.command("prompt")
 def prompt(
-    file: Path = typer.Argument(..., help='JSON {"instruction": str, "frames": [{"6": {...}}, ...]}'),
+    file: Path = typer.Argument(
+        ...,
+        help='JSON {"instruction": str, "frames": [{"6": {...}}, ...], "config"?: {...}, '
+        '"actions"?: list of ids} (actions: those taken before the current step, for config.prev_actions)',
+    ),
     style: str = typer.Option("paper", "--style", help="paper | solnav_code | compact"),
 ) -> None:
     """Print the prompt rendered from grid values in a JSON file."""

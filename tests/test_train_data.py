@@ -13,7 +13,7 @@ import pytest
 from train_support import write_corpus
 
 from pipeline.errors import PipelineError
-from pipeline.obs.prompt import PromptConfig
+from pipeline.obs.prompt import PromptConfig, action_steps
 from train.data import (
     FrameStore,
     PromptDataset,
@@ -117,7 +117,7 @@ def test_previous_actions_rendered_from_frames_equal_the_stored_prompts(tmp_path
     first = rendered.text(0).splitlines()[-1]
     assert first == "previous actions: none, none, none"
     row = ds[4]
-    taken = frames.actions_before(row["frames_key"], row["step"], 3)
+    taken = frames.actions(row["frames_key"], action_steps(row["step"], cfg))
     assert len(taken) == min(3, row["step"]) and rendered.text(4).count("previous actions: ") == 1
 
 

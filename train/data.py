@@ -28,7 +28,7 @@ import torch
 from pipeline.errors import PipelineError
 from pipeline.obs.actions import CHUNK_SIZE, NUM_ACTIONS
 from pipeline.obs.grids import Frame, Grid
-from pipeline.obs.prompt import PromptConfig, frame_steps, render_prompt
+from pipeline.obs.prompt import PromptConfig, action_steps, frame_steps, render_prompt
 from pipeline.shards import SAMPLES_SCHEMA, load_manifest_json, shard_files, validate_schema
 
 SAMPLE_COLUMNS = ("sample_id", "instruction", "step", "actions", "frames_key", "prompt", "prompt_style")
@@ -275,15 +275,12 @@ class FrameStore:
         self.codes = {k: np.concatenate(v) for k, v in codes.items()}
         self.action = np.concatenate(taken)
 
-    def actions_before(self, key: str, step: int, count: int) -> list[int]:
-        """The ``count`` actions taken just before ``step`` (fewer at the episode start), oldest first."""
-        out = []
-        for s in range(max(0, int(step) - count), int(step)):
-            try:
-                out.append(int(self.action[self.index[(key, s)]]))
-            except KeyError:
-                raise PipelineError(f"frames: no frame for frames_key {key!r} step {s}") from None
-        return out
+    def actions(self, key: str, steps: Sequence[int]) -> list[int]:
+        """The actions taken at ``steps`` (:func:`pipeline.obs.prompt.action_steps`)."""
+        try:
+            return [int(self.action[self.index[(key, int(s))]]) for s in steps]
+        except KeyError as exc:
+            raise PipelineError(f"frames: no frame for frames_key {key!r} step {exc.args[0][1]}") from None
 
     def frame(self, key: str, step: int) -> Frame:
         """The grids of one frame, as the prompt renderer takes them."""
@@ -366,11 +363,7 @@ class PromptDataset(torch.utils.data.Dataset):
             if self.fresh_noise:
                 seed += 1_000_003 * self.epoch
             frames = apply_noise(frames, self.noise, seed)
-        actions = None
-        if self.prompt.prev_actions:
-            actions = self.frames.actions_before(
-                row["frames_key"], int(row["step"]), self.prompt.prev_actions
-            )
+        actions = self.frames.actions(row["frames_key"], action_steps(int(row["step"]), self.prompt))
         return render_prompt(frames, row["instruction"], self.prompt, actions)
 
     def __getitem__(self, i: int) -> dict[str, Any]:

@@ -167,11 +167,16 @@ def _cells(grid: Grid, cfg: PromptConfig, compact: bool) -> list[list[str]]:
     return rows
 
 
+def action_steps(t: int, cfg: PromptConfig) -> list[int]:
+    """Episode steps whose actions a prompt at step ``t`` shows, oldest first: the last
+    ``cfg.prev_actions`` before ``t`` (fewer at the episode start; none when ``prev_actions`` is 0)."""
+    return list(range(max(0, t - cfg.prev_actions), t))
+
+
 def previous_actions(actions: Sequence[int], t: int, cfg: PromptConfig) -> list[int]:
-    """The actions a prompt at step ``t`` shows (``cfg.prev_actions`` of them at most): ``actions[t-k:t]``
-    of the episode's action sequence (``actions[i]`` taken at step ``i``)."""
-    k = cfg.prev_actions
-    return [int(a) for a in actions[max(0, t - k) : t]] if k else []
+    """The actions a prompt at step ``t`` shows, from the episode's action sequence (``actions[i]`` taken
+    at step ``i``)."""
+    return [int(actions[s]) for s in action_steps(t, cfg)]
 
 
 def _actions_text(actions: Sequence[int] | None, cfg: PromptConfig, compact: bool) -> str:
