@@ -72,7 +72,7 @@ def test_convert_records_the_spec_and_old_manifests_still_read(
     cfg = load_stage_config(DEMO_MANIFEST, "convert", ConvertConfig, demo_overrides(demo_root, demo_convert))
     corpus = Corpus.open(demo_convert)
     assert corpus.spec == ObservationSpec.from_settings(cfg.sim, cfg.resolutions, None, cfg.prompt)
-    assert corpus.spec.backend == "mesh" and corpus.spec.render == "sparse"
+    assert corpus.spec.backend == "mesh" and corpus.spec.render == "full"
     assert "observation spec" in (demo_convert / "README.md").read_text()
     old = tmp_path / "v1"
     shutil.copytree(demo_convert, old)

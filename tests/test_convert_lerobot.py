@@ -236,16 +236,15 @@ def test_eval_segments_a_robot_style_stream(
     def invoke(*extra: str) -> object:
         return CliRunner().invoke(app, [*args, *[a for s in [*sets, *extra] for a in ("--set", s)]])
 
-    sparse = invoke()
+    sparse = invoke('eval.sim.render="sparse"')
     assert sparse.exit_code == 2 and "eval.segment: the model needs full frames" in sparse.output
-    refused = invoke('eval.sim.render="full"')
-    assert refused.exit_code == 2 and "observation spec key 'render'" in refused.output
-    allow = "['render', 'sparse_rays', 'sparse_refinement', 'semantic_source']"  # a sparse checkpoint
-    ok = invoke('eval.sim.render="full"', f"eval.allow_spec_mismatch={allow}")
+    refused = invoke()
+    assert refused.exit_code == 2 and "observation spec key 'semantic_source'" in refused.output
+    ok = invoke("eval.allow_spec_mismatch=['semantic_source']")
     assert ok.exit_code == 0, ok.output
     summary = json.loads((tmp_path / "e" / "summary.json").read_text())
     got = {m["key"]: m["eval"] for m in summary["spec_mismatches"]}
-    assert got["render"] == "full" and got["semantic_source"] == "model:seg"
+    assert got == {"semantic_source": "model:seg"}
 
 
 @pytest.mark.slow

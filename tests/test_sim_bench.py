@@ -12,7 +12,11 @@ from solnav.bench.render import bench_render
 @pytest.mark.slow
 def test_bench_render_reports_speed_and_fidelity(demo_root: Path) -> None:
     r = bench_render(demo_root, max_poses=6, ks=(8,))
-    assert {"full_224x224", "full_640x480", "sparse_k8"} <= r["fps_per_core"].keys()
+    assert {"full_256x256", "raycast_256x256", "full_640x480", "sparse_k8"} <= r["fps_per_core"].keys()
+    assert r["full_speedup_vs_raycast"].keys() == {"256x256", "640x480"}
+    exact = r["text_agreement_exact_vs_raycast"]  # the default exact frames against one ray per pixel
+    for grid in exact["256x256"].values():
+        assert grid["cell"] >= 0.98 and grid["semantic"] >= 0.99 and grid["max_depth_error_m"] < 1e-3
     assert r["speedup_vs_full_640x480"]["sparse_k8"] > 3
     f = r["fidelity_k8"]
     assert f["rays_per_frame"] == 96 * 96

@@ -63,7 +63,10 @@ class SimConfig:
     camera: CameraConfig = field(default_factory=CameraConfig)
     agent: AgentConfig = field(default_factory=AgentConfig)
     actions: ActionSpaceConfig = field(default_factory=ActionSpaceConfig)
-    render: Literal["full", "sparse"] = "sparse"
+    render: Literal["full", "sparse"] = "full"
+    """``full``: every pixel (exact; the mesh backend rasterises); ``sparse``: the mesh backend's
+    stratified sample image (per-cell statistics of the full frame; the printed two-decimal depth differs
+    in about half the cells)."""
     sparse_rays: int = 10
     """Sparse mode: rays per side of each cell of the common grid refinement (10 -> 100 rays a cell, a
     120x120 sample image; meets 99% cell agreement with margin in ``pipeline bench render``)."""

@@ -35,6 +35,7 @@ from solnav.pipeline.obs.semantics import MPCAT40
 from solnav.pipeline.sim.base import Observation, Pose, SimConfig
 from solnav.pipeline.sim.navmap import NAV_CELL, NavGrid, NavMap, build_navmap
 from solnav.pipeline.sim.navmesh import navmesh_navmap, read_navmesh
+from solnav.pipeline.sim.raster import rasterize
 from solnav.pipeline.sim.scene_io import (
     UNLABELED,
     VOID,
@@ -52,6 +53,11 @@ LEVEL_TOLERANCE = 0.5
 """A position belongs to a floor level when its height is within this of the level's floor."""
 SNAP_DISTANCE = 0.5
 """Geodesic queries move a point this close to the navigable area onto it (habitat snaps to the navmesh)."""
+RASTER_MAX_FACES = 40_000
+"""Full frames of meshes up to this many triangles are rasterised, larger ones ray cast (both exact).
+Rasterising costs per triangle, embree per ray: at 256x256 the two break even near 40k triangles
+(measured on subdivided demo houses: 22k triangles 11 vs 14 ms a frame, 90k 34 vs 21 ms); real MP3D
+houses have several hundred thousand, the demo's about 1,500."""
 
 
 def nav_file(glb: Path) -> Path:
@@ -106,6 +112,7 @@ class MeshScene:
         rf, sf = self.render.faces, sem.faces
         shared = len(rf) == len(sf) and np.allclose(self.render.vertices[rf], sem.vertices[sf], atol=1e-4)
         self.sem_caster = None if shared else _Caster(sem.vertices, sem.faces)
+        self.semantic_mesh = sem
         self.face_category = face_cat
         self.lo = self.render.vertices.min(axis=0)
         self.hi = self.render.vertices.max(axis=0)
@@ -298,10 +305,32 @@ class MeshSimulator:
         return self.render_sparse() if self.config.render == "sparse" else self.render_full()
 
     def render_full(self) -> Observation:
+        """The exact frame: every pixel centre, rasterised (:mod:`pipeline.sim.raster`) or, for a mesh
+        over :data:`RASTER_MAX_FACES` triangles, ray cast."""
+        scene = self._require_scene()
         cam = self.config.camera
-        rows = np.arange(cam.height)
-        cols = np.arange(cam.width)
-        return self._render_pixels(rows, cols, sparse=False)
+        if len(scene.render.faces) > RASTER_MAX_FACES or (
+            scene.sem_caster is not None and len(scene.semantic_mesh.faces) > RASTER_MAX_FACES
+        ):
+            return self.render_raycast()
+        eye = self._eye()
+        focal = self._focal()
+        hit = rasterize(
+            scene.render.vertices, scene.render.faces, eye, self._yaw, cam.width, cam.height, focal
+        )
+        sem_prim = None
+        if scene.sem_caster is not None:
+            sem = scene.semantic_mesh
+            sem_prim = rasterize(sem.vertices, sem.faces, eye, self._yaw, cam.width, cam.height, focal)[
+                "primID"
+            ]
+        return self._observation(hit, sem_prim, (cam.height, cam.width), sparse=False)
+
+    def render_raycast(self) -> Observation:
+        """The exact frame by one embree ray per pixel centre: the reference :meth:`render_full` is checked
+        against (``pipeline bench render``, tests)."""
+        cam = self.config.camera
+        return self._render_pixels(np.arange(cam.height), np.arange(cam.width), sparse=False)
 
     def render_sparse(self) -> Observation:
         cam = self.config.camera
@@ -310,12 +339,19 @@ class MeshSimulator:
         cols = _stratified(cam.width, L, k)
         return self._render_pixels(rows, cols, sparse=True)
 
+    def _focal(self) -> float:
+        cam = self.config.camera
+        return cam.width / (2.0 * math.tan(math.radians(cam.hfov_deg) / 2.0))
+
+    def _eye(self) -> np.ndarray:
+        return self._position + np.array([0.0, self.config.camera.sensor_height, 0.0])
+
     def _camera_rays(self, rows: np.ndarray, cols: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Camera-frame ray components (x, y per ray; forward is -1) through pixel centres, cached."""
         cam = self.config.camera
         key = (cam, rows.tobytes(), cols.tobytes())
         if self._rays_key != key:
-            f = cam.width / (2.0 * math.tan(math.radians(cam.hfov_deg) / 2.0))
+            f = self._focal()
             x = (cols + 0.5 - cam.width / 2.0) / f
             y = -(rows + 0.5 - cam.height / 2.0) / f
             gx, gy = np.meshgrid(x, y)
@@ -324,19 +360,27 @@ class MeshSimulator:
         return self._rays
 
     def _render_pixels(self, rows: np.ndarray, cols: np.ndarray, sparse: bool) -> Observation:
-        """Cast one ray through the centre of every full-frame pixel (rows x cols)."""
+        """Cast one embree ray through the centre of every full-frame pixel (rows x cols)."""
         scene = self._require_scene()
-        cam = self.config.camera
         gx, gy, dirs = self._camera_rays(rows, cols)
         c, s = math.cos(self._yaw), math.sin(self._yaw)
         # Camera frame (x right, y up, looking along -z) rotated by yaw about +y.
         dirs[:, 0] = c * gx - s
         dirs[:, 1] = gy
         dirs[:, 2] = -s * gx - c
-        eye = self._position + np.array([0.0, cam.sensor_height, 0.0])
         origins = np.empty_like(dirs)
-        origins[:] = eye.astype(np.float32)
+        origins[:] = self._eye().astype(np.float32)
         hit = scene.caster.run(origins, dirs)
+        sem_prim = None if scene.sem_caster is None else scene.sem_caster.run(origins, dirs)["primID"]
+        return self._observation(hit, sem_prim, (len(rows), len(cols)), sparse)
+
+    def _observation(
+        self, hit: dict[str, np.ndarray], sem_prim: np.ndarray | None, shape: tuple[int, int], sparse: bool
+    ) -> Observation:
+        """RGB, clipped z-depth and mpcat40 ids from per-pixel hits (``sem_prim``: the semantic mesh's
+        triangle per pixel when it is not the render mesh)."""
+        scene = self._require_scene()
+        cam = self.config.camera
         prim = hit["primID"]
         ok = prim >= 0
         depth = np.zeros(len(prim), dtype=np.float32)
@@ -344,12 +388,10 @@ class MeshSimulator:
         rgb = np.zeros((len(prim), 3), dtype=np.uint8)
         rgb[ok] = scene.render.color_at(prim[ok], hit["u"][ok], hit["v"][ok])
         sem = np.full(len(prim), VOID, dtype=np.int32)
-        if scene.sem_caster is None:
+        if sem_prim is None:
             sem[ok] = scene.face_category[prim[ok]]
         else:
-            sh = scene.sem_caster.run(origins, dirs)["primID"]
-            sem[sh >= 0] = scene.face_category[sh[sh >= 0]]
-        shape = (len(rows), len(cols))
+            sem[sem_prim >= 0] = scene.face_category[sem_prim[sem_prim >= 0]]
         return Observation(
             rgb=rgb.reshape(*shape, 3),
             depth=depth.reshape(shape),

@@ -1,10 +1,11 @@
 """``pipeline bench convert``: end-to-end conversion throughput and on-disk size, with references.
 
-Measured in one run on a freshly generated demo (mesh backend, sparse rendering):
+Measured in one run on a freshly generated demo (mesh backend, the demo manifest's exact full frames):
 
 - frames/s end to end (read + render + grids + prompts + write + manifest) at ``-j 1`` and ``-j 2``;
-- the per-frame path (sparse render + one-pass ``extract_grids``) against the straightforward reference
-  (full-frame render + ``extract_grids_reference``) on the same poses;
+- the per-frame path (rasterised exact frame + one-pass ``extract_grids``) against the straightforward
+  reference (one embree ray per pixel + ``extract_grids_reference``) on the same poses, and the sparse
+  sample + one-pass grids beside them;
 - prompt cost per sample from stored grids against re-extracting every history frame's grids for each
   sample (what "samples x history" would cost);
 - bytes per sample on disk with and without the prompt, and the prompt column under plain writer
@@ -27,8 +28,9 @@ import pyarrow.parquet as pq
 from solnav.pipeline.config import load_stage_config
 from solnav.pipeline.shards import SAMPLES_SCHEMA, WriterOptions, shard_files, write_shard
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 DEMO_MANIFEST = REPO / "manifests" / "demo.toml"
+"""The benchmark converts with the demo job's own settings: it runs from a repository checkout."""
 
 
 def _config(root: Path, out: Path, **changes: Any) -> Any:
@@ -80,7 +82,8 @@ def _warm_up(cfg: Any) -> None:
 
 
 def _per_frame_reference(cfg: Any, max_frames: int) -> dict[str, Any]:
-    """Same poses, two per-frame paths: sparse + extract_grids vs full frame + extract_grids_reference."""
+    """Same poses, three per-frame paths: the exact frame rasterised + extract_grids (the default), the
+    sparse sample + extract_grids, and one ray per pixel + extract_grids_reference (the reference)."""
     from solnav.pipeline.episodes import read_split
     from solnav.pipeline.obs.grids import extract_grids, extract_grids_reference
     from solnav.pipeline.obs.prompt import frame_steps, render_prompt
@@ -105,10 +108,12 @@ def _per_frame_reference(cfg: Any, max_frames: int) -> dict[str, Any]:
     out: dict[str, Any] = {"frames": len(poses)}
     results = {}
     for name, render, extract in (
+        ("full_onepass", "full", extract_grids),
         ("sparse_onepass", "sparse", extract_grids),
-        ("full_reference", "full", extract_grids_reference),
+        ("raycast_reference", "raycast", extract_grids_reference),
     ):
-        sim = make_simulator(replace(sim_cfg, render=render))
+        sim = make_simulator(replace(sim_cfg, render="sparse" if render == "sparse" else "full"))
+        draw = sim.render_raycast if render == "raycast" else sim.render  # type: ignore[attr-defined]
         frames = []
         scene = None
         t_render = t_grids = 0.0
@@ -118,7 +123,7 @@ def _per_frame_reference(cfg: Any, max_frames: int) -> dict[str, Any]:
                 scene = path
             sim.set_pose(pose)
             t0 = time.perf_counter()
-            obs = sim.render()
+            obs = draw()
             t1 = time.perf_counter()
             frames.append(extract(obs.rgb, obs.depth, obs.semantic, obs.semantic_table, cfg.resolutions))
             t_grids += time.perf_counter() - t1
@@ -130,9 +135,9 @@ def _per_frame_reference(cfg: Any, max_frames: int) -> dict[str, Any]:
             "grids_ms": round(1e3 * t_grids / len(poses), 3),
             "frames_per_s": round(len(poses) / total, 1),
         }
-    out["speedup"] = round(out["sparse_onepass"]["frames_per_s"] / out["full_reference"]["frames_per_s"], 1)
+    out["speedup"] = round(out["full_onepass"]["frames_per_s"] / out["raycast_reference"]["frames_per_s"], 1)
     # Prompts from stored grids (one extraction per frame) vs re-extracting each sample's history frames.
-    frames = results["sparse_onepass"]
+    frames = results["full_onepass"]
     sim = make_simulator(sim_cfg)
     obs_cache = []
     scene = None
@@ -223,9 +228,11 @@ def _table(r: dict[str, Any]) -> str:
             f"x{r['j2_speedup']} vs -j 1; {r['cpu_ms_per_frame_j2']} CPU ms/frame",
         ),
         (
-            "per-frame path frames/s (sparse + one-pass grids)",
-            pf["sparse_onepass"]["frames_per_s"],
-            f"x{pf['speedup']} vs full frame + reference grids ({pf['full_reference']['frames_per_s']})",
+            "per-frame path frames/s (exact frame rasterised + one-pass grids)",
+            pf["full_onepass"]["frames_per_s"],
+            f"x{pf['speedup']} vs a ray per pixel + reference grids "
+            f"({pf['raycast_reference']['frames_per_s']}); "
+            f"sparse sample + one-pass grids {pf['sparse_onepass']['frames_per_s']}",
         ),
         (
             "prompt ms/sample from stored grids",

@@ -4,8 +4,8 @@ Per closed-loop step: ``render`` (the simulator's RGB + depth + semantic; on a r
 segmentation model), ``sop`` (grid extraction + prompt rendering: the paper's Structured Observation
 Preprocessor) and ``model`` (one forward of the checkpoint on that step's prompt, batch 1), median over
 the steps of a gt replay in a small synthetic demo house, on whatever device the predictor picks.
-Render and SOP are timed in the sparse mode (what convert and eval use), on full 256x256 frames (the
-R2R-CE preset) and on full 640x480 frames (the paper robot's camera).
+Render and SOP are timed on exact full 256x256 frames (the R2R-CE preset, what convert and eval use by
+default), in the sparse mode and on full 640x480 frames (the paper robot's camera).
 """
 
 from __future__ import annotations
@@ -30,8 +30,8 @@ MODES = (
     ("full", "r2r_ce", "full", 10**9),
     ("full_640", "r2r_ce_640", "full", 20),
 )
-"""(name, sim preset, render mode, step cap): what convert/eval use, full frames, and the paper robot's
-640x480 full frames (capped at 20 steps: ray casting 300k pixels a frame on a CPU is slow)."""
+"""(name, sim preset, render mode, step cap): the sparse sample, the default exact frames, and the paper
+robot's 640x480 full frames (capped at 20 steps: 300k pixels a frame on a CPU is slow)."""
 
 PAPER_RTX4090_MS = {"render": 3.0, "sop": 23.0, "model": 65.0}
 """The paper's RTX 4090 row (segmentation / SOP / Qwen3-Embedding), for comparison."""

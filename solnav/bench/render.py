@@ -1,5 +1,7 @@
-"""``pipeline bench render``: mesh-backend frames/s per core, sparse-vs-full grid fidelity and, where
-habitat-sim imports, habitat vs mesh full vs mesh sparse (frames/s and grid agreement).
+"""``pipeline bench render``: mesh-backend frames/s per core (exact full frames rasterised, the same
+frames ray cast one embree ray per pixel, the sparse sample), the text-level agreement of the exact
+frames with ray casting and of the sparse sample with the exact frames, and, where habitat-sim imports,
+habitat vs mesh full vs mesh sparse (frames/s and grid agreement).
 
 Frames per core: frames divided by the process CPU time (every thread counted; the best of two
 passes, so other load on a shared machine distorts it less). Fidelity: the grid extractor on the sparse
@@ -27,6 +29,7 @@ from solnav.pipeline.sim.base import CameraConfig, Pose, SimConfig, Simulator, y
 from solnav.pipeline.sim.mesh import MeshSimulator
 
 RESOLUTIONS = (6, 4, 2)
+CAMS = ("256x256", "640x480")
 
 
 def _poses(root: Path, max_poses: int) -> list[tuple[Path, Pose]]:
@@ -83,7 +86,7 @@ def _time(
         render = sim.render
     else:
         assert isinstance(sim, MeshSimulator)
-        render = sim.render_sparse if mode == "sparse" else sim.render_full
+        render = {"sparse": sim.render_sparse, "full": sim.render_full, "raycast": sim.render_raycast}[mode]
     best_cpu = best_wall = math.inf
     for _ in range(repeats):
         wall0, cpu0 = time.perf_counter(), time.process_time()
@@ -101,24 +104,31 @@ def _depth_text(depth: np.ndarray) -> np.ndarray:
     return np.char.mod("%.2f", np.asarray(depth, dtype=np.float64))
 
 
-def _fidelity(poses: list[tuple[Path, Pose]], cfg: SimConfig, ks: list[int]) -> dict[str, Any]:
+def _fidelity(
+    poses: list[tuple[Path, Pose]], cfg: SimConfig, ks: list[int], exact: bool = False
+) -> dict[str, Any]:
     """Per ``k`` (rays per refinement cell side) and grid resolution, sparse against full frames at
-    ``cfg``'s camera: semantic / colour agreement, depth errors, and text-level agreement (the depth as
+    ``cfg``'s camera (``exact``: the rasterised full frame against the ray-cast one instead, one row keyed
+    ``"exact"``): semantic / colour agreement, depth errors, and text-level agreement (the depth as
     printed, two decimals; ``cell_text``: the whole cell's printed text, all three fields)."""
     from solnav.pipeline.obs.grids import extract_grids
 
     full_sim = MeshSimulator(cfg)
-    stats: dict[int, dict[str, list[float]]] = {k: {} for k in ks}
+    keys: list[Any] = ["exact"] if exact else list(ks)
+    stats: dict[Any, dict[str, list[float]]] = {k: {} for k in keys}
     for glb, pose in poses:
         full_sim.open_scene(glb)
         full_sim.set_pose(pose)
-        o = full_sim.render_full()
+        o = full_sim.render_raycast() if exact else full_sim.render_full()
         ref = extract_grids(o.rgb, o.depth, o.semantic, o.semantic_table, RESOLUTIONS)
-        for k in ks:
-            sim = MeshSimulator(replace(cfg, sparse_rays=k))
-            sim.open_scene(glb)
-            sim.set_pose(pose)
-            s = sim.render_sparse()
+        for k in keys:
+            if exact:
+                s = full_sim.render_full()
+            else:
+                sim = MeshSimulator(replace(cfg, sparse_rays=k))
+                sim.open_scene(glb)
+                sim.set_pose(pose)
+                s = sim.render_sparse()
             got = extract_grids(s.rgb, s.depth, s.semantic, s.semantic_table, RESOLUTIONS)
             for n in RESOLUTIONS:
                 st = stats[k]
@@ -132,9 +142,10 @@ def _fidelity(poses: list[tuple[Path, Pose]], cfg: SimConfig, ks: list[int]) -> 
                 cell = same_text & (got[n].semantic == ref[n].semantic) & (got[n].color == ref[n].color)
                 st.setdefault(f"cell_text_{n}", []).extend(cell.ravel().tolist())
     out: dict[str, Any] = {}
-    for k in ks:
+    for k in keys:
         st = stats[k]
-        row: dict[str, Any] = {"rays_per_frame": (cfg.sparse_refinement * k) ** 2}
+        rays = cfg.camera.width * cfg.camera.height if exact else (cfg.sparse_refinement * k) ** 2
+        row: dict[str, Any] = {"rays_per_frame": rays}
         for n in RESOLUTIONS:
             row[f"semantic_agreement_{n}"] = float(np.mean(st[f"semantic_{n}"]))
             row[f"color_agreement_{n}"] = float(np.mean(st[f"color_{n}"]))
@@ -186,8 +197,8 @@ def _habitat_compare(poses: list[tuple[Path, Pose]], cams: dict[str, CameraConfi
 
 
 def _text_table(rows: dict[str, dict[str, Any]]) -> dict[str, Any]:
-    """Per camera resolution and grid: the share of cells whose printed text agrees between the default
-    sparse sample and the full frame, per field and for the whole cell."""
+    """Per camera resolution and grid: the share of cells whose printed text agrees between two renders
+    (the sparse sample and the exact frame, or the exact frame and ray casting), per field and whole cell."""
     return {
         cam: {
             f"{n}x{n}": {
@@ -214,8 +225,9 @@ def bench_render(
     ks: tuple[int, ...] = (4, 8, 10, 12),
     habitat_poses: int = 30,
 ) -> dict[str, Any]:
-    """Frames/s per core (224x224 HFOV 90, 640x480 HFOV 79, sparse at 640x480) and sparse fidelity; with
-    habitat-sim, habitat vs mesh full vs mesh sparse on ``habitat_poses`` of the poses."""
+    """Frames/s per core (exact full frames rasterised and ray cast at 256x256 HFOV 90 and 640x480 HFOV 79,
+    sparse at 640x480), the exact frames' text agreement with ray casting, the sparse fidelity against
+    the exact frames; with habitat-sim, habitat vs mesh full vs mesh sparse on ``habitat_poses`` poses."""
     tmp = None
     if scenes_root is None:
         from solnav.pipeline.sim.demo import generate
@@ -227,9 +239,12 @@ def bench_render(
         poses = _poses(Path(scenes_root), max_poses)
         cam640 = CameraConfig(640, 480, 79.0, 1.25, 0.0, 10.0)
         base = SimConfig(camera=cam640)
+        r2r = SimConfig(camera=CameraConfig(256, 256, 90.0, 1.25, 0.0, 10.0))  # the r2r_ce preset's camera
         modes = {
-            "full_224x224": (replace(base, camera=CameraConfig(224, 224, 90.0, 1.25, 0.0, 10.0)), "full"),
+            "full_256x256": (r2r, "full"),
+            "raycast_256x256": (r2r, "raycast"),
             "full_640x480": (base, "full"),
+            "raycast_640x480": (base, "raycast"),
             **{f"sparse_k{k}": (replace(base, sparse_rays=k), "sparse") for k in ks},
         }
         per_core, wall = {}, {}
@@ -237,13 +252,15 @@ def bench_render(
             per_core[name], wall[name] = _time(MeshSimulator(cfg), poses, mode)
         full = per_core["full_640x480"]
         speedup = {f"sparse_k{k}": per_core[f"sparse_k{k}"] / full for k in ks}
+        raster_speedup = {c: per_core[f"full_{c}"] / per_core[f"raycast_{c}"] for c in CAMS}
         fidelity = _fidelity(poses, base, list(ks))
-        r2r = SimConfig(camera=CameraConfig(256, 256, 90.0, 1.25, 0.0, 10.0))  # the r2r_ce preset's camera
         text = {
             "640x480": fidelity.get(str(base.sparse_rays))
             or _fidelity(poses, base, [base.sparse_rays])[str(base.sparse_rays)],
             "256x256": _fidelity(poses, r2r, [r2r.sparse_rays])[str(r2r.sparse_rays)],
         }
+        exact = {"640x480": _fidelity(poses, base, [], exact=True)["exact"]}
+        exact["256x256"] = _fidelity(poses, r2r, [], exact=True)["exact"]
         default_k = base.sparse_rays
         d = fidelity.get(str(default_k), {})
         target = {
@@ -252,15 +269,12 @@ def bench_render(
             "semantic_agreement": d.get("semantic_agreement", math.nan),
             "color_agreement": d.get("color_agreement", math.nan),
             "median_depth_error_m": d.get("median_depth_error_m", math.nan),
+            "cell_text_agreement": d.get("cell_text_agreement", math.nan),
         }
-        target["met"] = bool(
-            target["speedup"] >= 10
-            and min(target["semantic_agreement"], target["color_agreement"]) >= 0.99
-            and target["median_depth_error_m"] <= 0.02
-        )
+        target["met"] = bool(target["cell_text_agreement"] >= 0.99)
         habitat: dict[str, Any] = {"skipped": "habitat-sim not importable"}
         if importlib.util.find_spec("habitat_sim") is not None:
-            cams = {"224x224": modes["full_224x224"][0].camera, "640x480": cam640}
+            cams = {"224x224": CameraConfig(224, 224, 90.0, 1.25, 0.0, 10.0), "640x480": cam640}
             habitat = _habitat_compare(poses[:habitat_poses], cams)
         return {
             "scenes_root": str(scenes_root) if tmp is None else "(generated demo: 3 scenes, seed 0)",
@@ -269,6 +283,8 @@ def bench_render(
             "fps_per_core": _rounded(per_core, 1),
             "fps_wall": _rounded(wall, 1),
             "speedup_vs_full_640x480": _rounded(speedup, 1),
+            "full_speedup_vs_raycast": _rounded(raster_speedup, 2),
+            "text_agreement_exact_vs_raycast": _text_table(exact),
             **{f"fidelity_k{k}": _rounded(fidelity[str(k)], 5) for k in ks},
             "target_sparse_default": _rounded(target, 5),
             "text_agreement_sparse_default": _text_table(text),
