@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import math
 import warnings
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from functools import lru_cache
 from pathlib import Path
@@ -44,6 +45,7 @@ from solnav.pipeline.sim.scene_io import (
     scene_files,
     scene_inputs,
 )
+from solnav.pipeline.sim.surface import Surface, SurfaceGrid, build_surface
 
 PLAN_MARGIN = 0.05
 """The follower plans on a map eroded this much beyond the agent radius, so quantised headings do not
@@ -110,6 +112,7 @@ class MeshScene:
         self.lo = self.render.vertices.min(axis=0)
         self.hi = self.render.vertices.max(axis=0)
         self.levels: list[_Level] = []
+        self._surfaces: dict[float, Surface] = {}
         navmesh = glb.with_suffix(".navmesh")
         self.navmesh = read_navmesh(navmesh) if navmesh.is_file() else None
         nf = nav_file(glb)
@@ -134,6 +137,33 @@ class MeshScene:
         lv = _Level(navmap)
         self.levels.append(lv)
         return lv
+
+    def surface(self, agent_height: float, build: bool = True) -> Surface | None:
+        """The layered walkable surface of every floor and staircase (rasterised on first use; with
+        ``build=False`` only if it already was)."""
+        key = round(agent_height, 6)
+        if key not in self._surfaces and build:
+            self._surfaces[key] = build_surface(self.caster.cast, (self.lo, self.hi), agent_height)
+        return self._surfaces.get(key)
+
+    def find_level(self, y: float, agent_height: float) -> _Level | None:
+        """The floor level a position at height ``y`` belongs to. A new level's height is ``y`` itself,
+        except where the scene's surface links floors: there it is the nearest floor's height, and a
+        height near no floor (on the stairs) has no level (None)."""
+        for lv in self.levels:
+            if (
+                abs(lv.navmap.floor_y - y) <= LEVEL_TOLERANCE
+                and lv.navmap.agent_height >= agent_height - 1e-6
+            ):
+                return lv
+        surface = self.surface(agent_height) if self.levels else None
+        if surface is not None and surface.links_floors:
+            floors = surface.floor_heights
+            near = floors[np.abs(floors - y) <= LEVEL_TOLERANCE]
+            if near.size == 0:
+                return None
+            y = float(near[np.argmin(np.abs(near - y))])
+        return self.level(y, agent_height)
 
 
 @lru_cache(maxsize=3)
@@ -186,6 +216,27 @@ class MeshSimulator:
         lv = self._require_scene().level(y, self.config.agent.height)
         return lv.grid(self.config.agent.radius + extra)
 
+    def _level_grid(self, y: float, extra: float = 0.0) -> NavGrid | None:
+        """The grid of the floor level at height ``y`` (None on stairs, see :meth:`MeshScene.find_level`)."""
+        lv = self._require_scene().find_level(y, self.config.agent.height)
+        return None if lv is None else lv.grid(self.config.agent.radius + extra)
+
+    def _on_level(self, p: np.ndarray) -> NavGrid | None:
+        """The level grid ``p`` stands on (within LEVEL_TOLERANCE of its floor, on a free cell), or None."""
+        lv = self._require_scene().find_level(float(p[1]), self.config.agent.height)
+        if lv is None or abs(lv.navmap.floor_y - p[1]) > LEVEL_TOLERANCE:
+            return None
+        grid = lv.grid(self.config.agent.radius)
+        return grid if grid.free_point(float(p[0]), float(p[2])) else None
+
+    def _surface_grid(self, extra: float = 0.0, build: bool = True) -> SurfaceGrid | None:
+        """The scene's layered surface eroded for the agent when it links floors (multi-floor scenes),
+        else None: single-floor scenes navigate on their level grids alone."""
+        surface = self._require_scene().surface(self.config.agent.height, build)
+        if surface is None or not surface.links_floors:
+            return None
+        return surface.eroded_for(self.config.agent.radius + extra)
+
     def navmap(self, y: float, agent_height: float | None = None) -> NavMap:
         """The open scene's navigability map at floor height ``y`` (rasterised on first use)."""
         h = self.config.agent.height if agent_height is None else agent_height
@@ -215,19 +266,42 @@ class MeshSimulator:
         return Pose(self._position.copy(), self._yaw)
 
     def is_navigable(self, p: np.ndarray) -> bool:
+        """On a floor level's free area, or (multi-floor scenes) on the stairs' free surface."""
         scene = self._require_scene()
         p = np.asarray(p, dtype=np.float64).reshape(3)
-        lv = scene.level(float(p[1]), self.config.agent.height)
-        if abs(lv.navmap.floor_y - p[1]) > LEVEL_TOLERANCE:
-            return False
-        return lv.grid(self.config.agent.radius).free_point(float(p[0]), float(p[2]))
+        lv = scene.find_level(float(p[1]), self.config.agent.height)
+        on_floor = lv is not None and abs(lv.navmap.floor_y - p[1]) <= LEVEL_TOLERANCE
+        if on_floor and lv.grid(self.config.agent.radius).free_point(float(p[0]), float(p[2])):
+            return True
+        surface = self._surface_grid()
+        return surface is not None and surface.locate(p, LEVEL_TOLERANCE) is not None
 
     # ---------------------------------------------------------------------------------------- motion
     def _forward_vector(self) -> np.ndarray:
         s = self.config.actions.forward_m
         return np.array([-math.sin(self._yaw) * s, -math.cos(self._yaw) * s])
 
+    def _advance(
+        self, xz: np.ndarray, d: np.ndarray, free: Callable[[np.ndarray, np.ndarray], float]
+    ) -> tuple[np.ndarray, bool]:
+        """(where a forward step ``d`` from ``xz`` ends, whether it collided) given ``free(a, b)``, the
+        fraction of segment a-b that can be travelled."""
+        frac = free(xz, xz + d)
+        if frac >= 1.0:
+            return xz + d, False
+        target = xz + d
+        candidates = [xz + frac * d]
+        if self.config.agent.allow_sliding:
+            # Slide along the obstacle: keep the largest free part of each axis component and end at the
+            # candidate nearest the intended target (habitat projects onto its navmesh).
+            for comp in (np.array([d[0], 0.0]), np.array([0.0, d[1]])):
+                candidates.append(xz + free(xz, xz + comp) * comp)
+        return min(candidates, key=lambda c: float(np.linalg.norm(c - target))), True
+
     def step(self, action: Action) -> bool:
+        """Turn, or move forward with collision. On a floor the step is checked on the floor's level grid
+        (y unchanged); where that blocks or the agent is on stairs and the scene's surface links floors,
+        on the surface, and y follows the surface (habitat snaps its agent to the navmesh)."""
         a = Action(int(action))
         if a == Action.STOP:
             return False
@@ -235,27 +309,57 @@ class MeshSimulator:
             turn = math.radians(self.config.actions.turn_deg)
             self._yaw = math.remainder(self._yaw + (turn if a == Action.TURN_LEFT else -turn), 2 * math.pi)
             return False
-        grid = self._grid(float(self._position[1]))
-        xz = self._position[[0, 2]]
-        d = self._forward_vector()
-        frac = grid.free_segment(xz, xz + d)
-        if frac >= 1.0:
-            new = xz + d
-        else:
-            target = xz + d
-            candidates = [xz + frac * d]
-            if self.config.agent.allow_sliding:
-                # Slide along the obstacle: keep the largest free part of each axis component and end at
-                # the candidate nearest the intended target (habitat projects onto its navmesh).
-                for comp in (np.array([d[0], 0.0]), np.array([0.0, d[1]])):
-                    candidates.append(xz + grid.free_segment(xz, xz + comp) * comp)
-            new = min(candidates, key=lambda c: float(np.linalg.norm(c - target)))
-        self._position = np.array([new[0], self._position[1], new[1]])
-        return frac < 1.0
+        p, xz, d = self._position, self._position[[0, 2]], self._forward_vector()
+        level = self._on_level(p)
+        if level is not None and level.free_segment(xz, xz + d) >= 1.0:
+            self._position = self._surface_point(xz, xz + d, self._surface_grid(build=False))
+            return False
+        surface = self._surface_grid()
+        node = surface.locate(p, LEVEL_TOLERANCE) if surface is not None else None
+        if surface is not None and node is not None:
+            walks = surface.walk(xz, node, xz + d)[0] >= 1.0
+            if walks or level is None:
+                new, collided = self._advance(xz, d, lambda u, v: surface.walk(u, node, v)[0])
+                self._position = np.array([new[0], surface.height_after(xz, node, new), new[1]])
+                return collided
+        grid = level if level is not None else self._grid(float(p[1]))
+        new, collided = self._advance(xz, d, grid.free_segment)
+        self._position = np.array([new[0], p[1], new[1]])
+        return collided
+
+    def _surface_point(self, xz: np.ndarray, new: np.ndarray, surface: SurfaceGrid | None) -> np.ndarray:
+        """The position after a free level step to ``new``: at the surface's height there in multi-floor
+        scenes (so stepping off the stairs lands on the floor), else at the current height."""
+        y = float(self._position[1])
+        node = surface.locate(self._position, LEVEL_TOLERANCE) if surface is not None else None
+        if surface is not None and node is not None and surface.walk(xz, node, new)[0] >= 1.0:
+            y = surface.height_after(xz, node, new)
+        return np.array([new[0], y, new[1]])
+
+    def _same_level(self, a: np.ndarray, b: np.ndarray) -> NavGrid | None:
+        """The level grid both points stand on, or None (different floors, or one on the stairs)."""
+        ga, gb = self._on_level(a), self._on_level(b)
+        return ga if ga is not None and ga is gb else None
 
     def geodesic_distance(self, a: np.ndarray, b: np.ndarray) -> float:
+        """On one floor: the level grid's visibility-graph distance. Between floors, or when the floor
+        alone does not connect them (multi-floor scenes): the surface's 3D distance over the stairs;
+        inf between floors that nothing walkable connects."""
         a = np.asarray(a, dtype=np.float64).reshape(3)
         b = np.asarray(b, dtype=np.float64).reshape(3)
+        d = self._level_distance(a, b) if self._same_level(a, b) is not None else math.inf
+        if math.isfinite(d):
+            return d
+        surface = self._surface_grid()
+        if surface is not None:
+            return surface.distance(a, b, SNAP_DISTANCE, LEVEL_TOLERANCE)
+        scene, height = self._require_scene(), self.config.agent.height
+        la, lb = scene.find_level(float(a[1]), height), scene.find_level(float(b[1]), height)
+        if la is not None and lb is not None and la is not lb:
+            return math.inf  # floors that no stairs connect
+        return self._level_distance(a, b)
+
+    def _level_distance(self, a: np.ndarray, b: np.ndarray) -> float:
         grid = self._grid(float(a[1]))
         pa = grid.snap(a[[0, 2]], SNAP_DISTANCE)
         pb = grid.snap(b[[0, 2]], SNAP_DISTANCE)
@@ -266,19 +370,20 @@ class MeshSimulator:
     def greedy_action(self, goal: np.ndarray, goal_radius: float) -> Action:
         """Turn toward the next corner of the shortest path (planned with a safety margin) until the
         heading is within half a turn of it, then move forward; STOP inside ``goal_radius``, or when one
-        step from the goal and a step would not bring the agent closer."""
+        step from the goal and a step would not bring the agent closer. The path is planned on the level
+        grid when agent and goal share a floor, else (multi-floor scenes) on the surface over the stairs."""
         goal = np.asarray(goal, dtype=np.float64).reshape(3)
         xz = self._position[[0, 2]]
         g = goal[[0, 2]]
         dist = float(np.linalg.norm(g - xz))
-        if dist < goal_radius:
+        near = abs(goal[1] - self._position[1]) <= LEVEL_TOLERANCE
+        if dist < goal_radius and near:
             return Action.STOP
-        plan = self._grid(float(self._position[1]), PLAN_MARGIN)
-        start = plan.snap(xz, SNAP_DISTANCE)
-        target = plan.snap(g, SNAP_DISTANCE)
-        if start is None or target is None:
-            return Action.STOP
-        aim = plan.next_waypoint(start, target, lookahead=self.config.actions.forward_m)
+        same = self._same_level(self._position, goal) is not None
+        surface = None if same else self._surface_grid(PLAN_MARGIN)
+        aim = self._level_aim(xz, g) if surface is None else None
+        if aim is None and (surface is not None or (surface := self._surface_grid(PLAN_MARGIN)) is not None):
+            aim = surface.next_waypoint(self._position, goal, SNAP_DISTANCE, LEVEL_TOLERANCE)
         if aim is None:
             return Action.STOP
         if np.linalg.norm(aim - xz) < 1e-9:
@@ -288,10 +393,19 @@ class MeshSimulator:
         half = math.radians(self.config.actions.turn_deg) / 2 + 1e-9
         if abs(err) <= half:
             step = self._forward_vector()
-            if dist < self.config.actions.forward_m and np.linalg.norm(xz + step - g) >= dist:
+            if near and dist < self.config.actions.forward_m and np.linalg.norm(xz + step - g) >= dist:
                 return Action.STOP
             return Action.MOVE_FORWARD
         return Action.TURN_LEFT if err > 0 else Action.TURN_RIGHT
+
+    def _level_aim(self, xz: np.ndarray, g: np.ndarray) -> np.ndarray | None:
+        """The next corner toward ``g`` on the agent's level, planned with the safety margin."""
+        plan = self._grid(float(self._position[1]), PLAN_MARGIN)
+        start = plan.snap(xz, SNAP_DISTANCE)
+        target = plan.snap(g, SNAP_DISTANCE)
+        if start is None or target is None:
+            return None
+        return plan.next_waypoint(start, target, lookahead=self.config.actions.forward_m)
 
     # ------------------------------------------------------------------------------------------ render
     def render(self) -> Observation:

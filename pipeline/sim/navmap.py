@@ -119,24 +119,29 @@ class NavMap:
         return NavGrid(self, radius)
 
 
-def _multi_hit_cells(
+def multi_hits(
     cast: CastFn, origins: np.ndarray, direction: np.ndarray, max_hits: int = 256
-) -> np.ndarray:
-    """Every hit point along parallel rays (the ray restarts just past each hit)."""
-    hits = []
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Every hit along parallel rays (the ray restarts just past each hit): (ray index (n,), hit points
+    (n, 3), hit normals (n, 3))."""
+    rays, hits, normals = [], [], []
     o = origins.copy()
     d = np.broadcast_to(direction, o.shape).copy()
     alive = np.arange(len(o))
     for _ in range(max_hits):
         if alive.size == 0:
             break
-        t, _n = cast(o[alive], d[alive])
+        t, n = cast(o[alive], d[alive])
         ok = np.isfinite(t)
         alive = alive[ok]
         p = o[alive] + d[alive] * t[ok, None]
+        rays.append(alive)
         hits.append(p)
+        normals.append(np.asarray(n, dtype=np.float64).reshape(-1, 3)[ok])
         o[alive] = p + d[alive] * 1e-4
-    return np.concatenate(hits) if hits else np.zeros((0, 3))
+    if not hits:
+        return np.zeros(0, dtype=np.int64), np.zeros((0, 3)), np.zeros((0, 3))
+    return np.concatenate(rays), np.concatenate(hits), np.concatenate(normals)
 
 
 def build_navmap(
@@ -174,7 +179,7 @@ def build_navmap(
         ro = np.stack([np.full(rows, origin[0] - 1.0), np.full(rows, h), zs], axis=1)
         co = np.stack([xs, np.full(cols, h), np.full(cols, origin[1] - 1.0)], axis=1)
         for orig, direction in ((ro, np.array([1.0, 0.0, 0.0])), (co, np.array([0.0, 0.0, 1.0]))):
-            p = _multi_hit_cells(cast, orig, direction)
+            _, p, _ = multi_hits(cast, orig, direction)
             c = np.floor((p[:, 0] - origin[0]) / cell).astype(np.int64)
             r = np.floor((p[:, 2] - origin[1]) / cell).astype(np.int64)
             ok = (r >= 0) & (r < rows) & (c >= 0) & (c < cols)
