@@ -269,13 +269,20 @@ def demo(
     ),
     seed: int = typer.Option(0, "--seed"),
     fmt: str = typer.Option("r2r", "--format", metavar="r2r|rxr", help="Episode file format."),
+    two_storey: int = typer.Option(
+        0, "--two-storey", help="How many of the houses have two floors and a staircase (paths take it)."
+    ),
     as_json: bool = typer.Option(False, "--json"),
 ) -> None:
     """Write synthetic MP3D-format houses and R2R-CE (or RxR-CE) format episodes."""
     from solnav.pipeline.sim.demo import generate
 
     _emit(
-        _guard(lambda: generate(out, scenes, episodes_per_scene, seed, fmt, progress=not as_json)),
+        _guard(
+            lambda: generate(
+                out, scenes, episodes_per_scene, seed, fmt, progress=not as_json, two_storey=two_storey
+            )
+        ),
         as_json,
     )
 

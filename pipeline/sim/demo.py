@@ -33,7 +33,7 @@ from solnav.pipeline.obs.actions import Action, solnav_to_habitat
 from solnav.pipeline.obs.semantics import MPCAT40_INDEX
 from solnav.pipeline.sim.base import PRESETS, Pose, SimConfig, quaternion_from_yaw, yaw_from_quaternion
 from solnav.pipeline.sim.follow import dedup_locations, follow_waypoints
-from solnav.pipeline.sim.mesh import PLAN_MARGIN, MeshSimulator, nav_file
+from solnav.pipeline.sim.mesh import LEVEL_TOLERANCE, PLAN_MARGIN, SNAP_DISTANCE, MeshSimulator, nav_file
 from solnav.pipeline.sim.navmap import NavGrid
 from solnav.pipeline.sim.scene_io import (
     HouseCategory,
@@ -45,7 +45,8 @@ from solnav.pipeline.sim.scene_io import (
     write_house,
     write_semantic_ply,
 )
-from solnav.pipeline.sim.synthetic import CEILING, REGION_CODE, House, build_house
+from solnav.pipeline.sim.surface import SurfaceGrid
+from solnav.pipeline.sim.synthetic import CEILING, REGION_CODE, STOREY, House, build_house
 
 SPLITS = ("train", "val_seen", "val_unseen")
 R2R_DIR = "R2R_VLNCE_synthetic"
@@ -105,14 +106,15 @@ def write_scene(house: House, scene_dir: Path) -> dict[str, Any]:
     ]
     regions = []
     for r in house.rooms:
-        c = world_to_mp3d(np.array([[r.center[0], 1.3, r.center[1]]]))[0]
-        regions.append(HouseRegion(r.index, 0, REGION_CODE[r.kind], (c[0], c[1], c[2])))
+        c = world_to_mp3d(np.array([[r.center[0], r.y + 1.3, r.center[1]]]))[0]
+        regions.append(HouseRegion(r.index, r.level, REGION_CODE[r.kind], (c[0], c[1], c[2])))
     objects = []
     for o in house.objects:
         c = world_to_mp3d(o.center[None])[0]
         objects.append(HouseObject(o.index, o.room, cat_index[o.category], (c[0], c[1], c[2])))
     lo = world_to_mp3d(np.array([[verts[:, 0].min(), -0.05, verts[:, 2].max()]]))[0]
-    hi = world_to_mp3d(np.array([[verts[:, 0].max(), CEILING + 0.05, verts[:, 2].min()]]))[0]
+    top = CEILING + 0.05 + (house.storeys - 1) * STOREY
+    hi = world_to_mp3d(np.array([[verts[:, 0].max(), top, verts[:, 2].min()]]))[0]
     write_house(scene_dir / f"{name}.house", name, categories, regions, objects, (lo, hi))
     return {"faces": int(len(faces)), "objects": len(house.objects), "categories": used}
 
@@ -145,9 +147,13 @@ class _Describer:
         self.salient = [o for o in house.objects if o.category not in SALIENT_SKIP]
 
     def rooms_along(self, pts: np.ndarray) -> list[tuple[int, int]]:
-        """[(room, index of the first sample in it)] along densely sampled path points."""
+        """[(room, index of the first sample in it)] along densely sampled path points ((x, z), or
+        (x, y, z) on a two-storey house's paths)."""
         seq: list[tuple[int, int]] = []
-        for i, r in enumerate(self.house.rooms_at(pts)):
+        rooms = (
+            self.house.rooms_at(pts[:, [0, 2]], pts[:, 1]) if pts.shape[1] == 3 else self.house.rooms_at(pts)
+        )
+        for i, r in enumerate(rooms):
             if r >= 0 and (not seq or seq[-1][0] != r):
                 seq.append((r, i))
         return seq
@@ -240,11 +246,64 @@ def _hindi(house: House, path: list[np.ndarray]) -> str:
     desc = _Describer(house)
     pts = _densify(path)
     seq = desc.rooms_along(pts)
-    goal = desc.landmark(seq[-1][0], pts[-2:], set()) or "doorway"
+    goal = desc.landmark(seq[-1][0], pts[-2:, [0, -1]], set()) or "doorway"
+    stairs = ""
+    if len(path[0]) == 3:  # over the stairs: up (ऊपर) or down (नीचे)
+        stairs = f", सीढ़ियों से {'ऊपर' if path[-1][1] > path[0][1] else 'नीचे'} जाइए और "
     return (
-        f"{house.rooms[seq[0][0]].kind} से बाहर निकलिए और {house.rooms[seq[-1][0]].kind} में जाइए। "
-        f"{goal} के पास रुक जाइए।"
+        f"{house.rooms[seq[0][0]].kind} से बाहर निकलिए{stairs or ' और '}{house.rooms[seq[-1][0]].kind} में "
+        f"जाइए। {goal} के पास रुक जाइए।"
     )
+
+
+def _stair_instructions(
+    house: House, path: list[np.ndarray], start_yaw: float, rng: np.random.Generator, n: int
+) -> list[str]:
+    """``n`` different templated instructions for a path (x, y, z points) from one floor to the other."""
+    desc = _Describer(house)
+    pts = _densify(path)
+    seq = desc.rooms_along(pts)
+    start, goal = house.rooms[seq[0][0]], house.rooms[seq[-1][0]]
+    stair_room = next(
+        r for r in house.rooms if r.level == start.level and np.allclose(r.lo, house.rooms[0].lo)
+    )
+    way, floor = ("up", "upper") if path[-1][1] > path[0][1] else ("down", "lower")
+    used: set[int] = set()
+    goal_mark = desc.landmark(goal.index, pts[-2:, [0, 2]], used) or "doorway"
+    start_mark = desc.landmark(start.index, pts[:12, [0, 2]], used)
+    facing = np.array([-math.sin(start_yaw), -math.cos(start_yaw)])
+    first = _turn_word(facing, (path[1] - path[0])[[0, 2]])
+    start_phrase = {
+        "straight": "Walk forward",
+        "around": "Turn around",
+        "left": "Turn left",
+        "right": "Turn right",
+    }[first]
+    passing = f", passing the {start_mark}," if start_mark else ""
+    out = [
+        f"{start_phrase} and walk to the staircase in the {stair_room.kind}. Go {way} the stairs, then go "
+        f"into the {goal.kind} and stop next to the {goal_mark}.",
+        f"Leave the {start.kind}{passing} and take the stairs {way} to the {floor} floor. Enter the "
+        f"{goal.kind} and wait by the {goal_mark}.",
+        f"Go {way}stairs to the {goal.kind}. Once you are inside, stop in front of the {goal_mark}.",
+    ]
+    order = rng.permutation(len(out))[:n]
+    return [out[int(i)] for i in order]
+
+
+def _texts(house: House, traj: dict[str, Any], rng: np.random.Generator, n: int) -> list[str]:
+    """The trajectory's templated instructions: over the stairs, or on one floor."""
+    make = _stair_instructions if len(traj["path"][0]) == 3 else _instructions
+    return make(house, traj["path"], traj["yaw"], rng, n)
+
+
+def _adjacency(house: House) -> dict[int, set[int]]:
+    """Rooms joined by a doorway."""
+    adj: dict[int, set[int]] = {r.index: set() for r in house.rooms}
+    for d in house.doors:
+        adj[d.rooms[0]].add(d.rooms[1])
+        adj[d.rooms[1]].add(d.rooms[0])
+    return adj
 
 
 def _plan_trajectory(
@@ -252,10 +311,7 @@ def _plan_trajectory(
 ) -> list[np.ndarray] | None:
     """A shortest path from one room to a room 1-2 doorways away, 5-15 m long."""
     n_rooms = len(house.rooms)
-    adj = {i: set() for i in range(n_rooms)}
-    for d in house.doors:
-        adj[d.rooms[0]].add(d.rooms[1])
-        adj[d.rooms[1]].add(d.rooms[0])
+    adj = _adjacency(house)
     for _ in range(60):
         a = int(rng.integers(n_rooms))
         hop1 = sorted(adj[a])
@@ -273,8 +329,35 @@ def _plan_trajectory(
         path = plan.shortest_path(p0, p1)
         if path is None:
             continue
-        length = float(sum(np.linalg.norm(q - p) for p, q in zip(path[:-1], path[1:], strict=True)))
-        if MIN_PATH <= length <= MAX_PATH:
+        if MIN_PATH <= _length(path) <= MAX_PATH:
+            return path
+    return None
+
+
+def _length(path: list[np.ndarray]) -> float:
+    return float(sum(np.linalg.norm(q - p) for p, q in zip(path[:-1], path[1:], strict=True)))
+
+
+def _plan_stair_trajectory(
+    house: House, plan: SurfaceGrid, rng: np.random.Generator, nodes: np.ndarray, room_of_node: np.ndarray
+) -> list[np.ndarray] | None:
+    """A shortest path (x, y, z points) over the stairs, from the stairwell's room or a room next to it
+    on one floor to the same on the other floor, 5-15 m long."""
+    adj = _adjacency(house)
+    stair = [
+        next(r.index for r in house.rooms if r.level == lv and np.allclose(r.lo, house.rooms[0].lo))
+        for lv in (0, 1)
+    ]
+    for _ in range(60):
+        ends = []
+        for lv in (0, 1) if rng.random() < 0.5 else (1, 0):
+            near = [stair[lv], *sorted(adj[stair[lv]])]
+            cells = nodes[room_of_node == near[int(rng.integers(len(near)))]]
+            ends.append(cells[int(rng.integers(len(cells)))] if len(cells) else None)
+        if ends[0] is None or ends[1] is None:
+            continue
+        path = plan.path(ends[0], ends[1], SNAP_DISTANCE, LEVEL_TOLERANCE)
+        if path is not None and MIN_PATH <= _length(path) <= MAX_PATH:
             return path
     return None
 
@@ -295,19 +378,37 @@ def _scene_episodes(
     cfg = _sim_config(fmt)
     sim = MeshSimulator(cfg)
     sim.open_scene(glb)
-    plan = sim.nav_grid(0.0, PLAN_RADIUS + PLAN_MARGIN)
-    rr, cc = np.nonzero(plan.ok)
-    cells = plan.origin + (np.stack([cc, rr], axis=1) + 0.5) * plan.cell
-    room_of_cell = house.rooms_at(cells)
+    if house.storeys > 1:
+        surface = sim.surface_grid(PLAN_RADIUS + PLAN_MARGIN)
+        if surface is None:
+            raise PipelineError(f"{glb}: the staircase does not connect the floors")
+        ll, rr, cc = np.nonzero(surface.ok)
+        ys = surface.height[ll, rr, cc]
+        on_floor = np.min(np.abs(ys[:, None] - np.array([0.0, STOREY])[None]), axis=1) < 1e-6
+        xz = surface.origin + (np.stack([cc, rr], axis=1) + 0.5) * surface.cell
+        cells = np.stack([xz[:, 0], ys, xz[:, 1]], axis=1)[on_floor]
+        room_of_cell = house.rooms_at(cells[:, [0, 2]], cells[:, 1])
+
+        def planner() -> list[np.ndarray] | None:
+            return _plan_stair_trajectory(house, surface, rng, cells, room_of_cell)
+    else:
+        plan = sim.nav_grid(0.0, PLAN_RADIUS + PLAN_MARGIN)
+        rr, cc = np.nonzero(plan.ok)
+        cells = plan.origin + (np.stack([cc, rr], axis=1) + 0.5) * plan.cell
+        room_of_cell = house.rooms_at(cells)
+
+        def planner() -> list[np.ndarray] | None:
+            return _plan_trajectory(house, plan, rng, cells, room_of_cell)
+
     trajectories = []
     attempts = 0
     while len(trajectories) < n_traj and attempts < n_traj * 10:
         attempts += 1
-        path = _plan_trajectory(house, plan, rng, cells, room_of_cell)
+        path = planner()
         if path is None:
             continue
         waypoints = _waypoints(path)
-        pts3 = [np.array([p[0], 0.0, p[1]]) for p in waypoints]
+        pts3 = [np.array([p[0], 0.0, p[1]]) if len(p) == 2 else np.asarray(p) for p in waypoints]
         yaw = float(rng.uniform(-math.pi, math.pi))
         q = quaternion_from_yaw(yaw)
         start = Pose(pts3[0], yaw_from_quaternion(q))
@@ -437,15 +538,25 @@ def _rxr_files(root: Path, split_eps: dict[str, list[dict[str, Any]]]) -> None:
 
 
 def generate(
-    out: Path, scenes: int, episodes_per_scene: int, seed: int, fmt: str, progress: bool = True
+    out: Path,
+    scenes: int,
+    episodes_per_scene: int,
+    seed: int,
+    fmt: str,
+    progress: bool = True,
+    two_storey: int = 0,
 ) -> dict[str, Any]:
-    """Write the demo scenes and episodes under ``out``; returns a JSON-able summary."""
+    """Write the demo scenes and episodes under ``out``; returns a JSON-able summary. The last
+    ``two_storey`` scenes are two-storey houses whose paths all take the stairs (the others, and so the
+    default output, are as without it)."""
     if fmt not in ("r2r", "rxr"):
         raise PipelineError(f"--format: expected 'r2r' or 'rxr', got {fmt!r}")
     if scenes < 1 or episodes_per_scene < 1:
         raise PipelineError(
             f"--scenes / --episodes-per-scene must be >= 1, got {scenes}, {episodes_per_scene}"
         )
+    if not 0 <= two_storey <= scenes:
+        raise PipelineError(f"--two-storey: expected 0..{scenes} (at most --scenes), got {two_storey}")
     t0 = time.perf_counter()
     out = Path(out)
     scene_root = out / "scene_datasets" / "synthetic"
@@ -466,7 +577,7 @@ def generate(
     iterator = track(list(enumerate(names)), description="demo scenes") if progress else enumerate(names)
     for i, name in iterator:
         rng = np.random.default_rng([seed, i])
-        house = build_house(name, rng)
+        house = build_house(name, rng, two_storey=i >= scenes - two_storey)
         scene_dir = scene_root / name
         stats = write_scene(house, scene_dir)
         categories.update(stats["categories"])
@@ -486,7 +597,7 @@ def generate(
             split = "val_unseen" if name in unseen else ("val_seen" if held else "train")
             if fmt == "r2r":
                 n_instr = 3 if rng.random() < 0.8 else 2
-                for text in _instructions(house, t["path"], t["yaw"], rng, n_instr):
+                for text in _texts(house, t, rng, n_instr):
                     split_eps[split].append(
                         {
                             "episode_id": episode_id,
@@ -501,11 +612,7 @@ def generate(
                 langs = ["en-US", "en-IN", "hi-IN"]
                 for role in ("guide", "follower"):
                     lang = langs[int(rng.integers(len(langs)))]
-                    text = (
-                        _hindi(house, t["path"])
-                        if lang == "hi-IN"
-                        else _instructions(house, t["path"], t["yaw"], rng, 1)[0]
-                    )
+                    text = _hindi(house, t["path"]) if lang == "hi-IN" else _texts(house, t, rng, 1)[0]
                     split_eps[split].append(
                         {
                             "episode_id": episode_id,
@@ -528,6 +635,7 @@ def generate(
                 "split": "val_unseen" if name in unseen else "train/val_seen",
                 "trajectories": len(trajs),
                 **{k: v for k, v in stats.items() if k != "categories"},
+                **({"storeys": house.storeys} if house.storeys > 1 else {}),
             }
         )
     ds_root = out / "datasets" / (R2R_DIR if fmt == "r2r" else RXR_DIR)

@@ -148,8 +148,8 @@ class MeshScene:
 
     def find_level(self, y: float, agent_height: float) -> _Level | None:
         """The floor level a position at height ``y`` belongs to. A new level's height is ``y`` itself,
-        except where the scene's surface links floors: there it is the nearest floor's height, and a
-        height near no floor (on the stairs) has no level (None)."""
+        except where the scene's surface links floors: near a floor it links it is that floor's height,
+        and a height between them near neither (on the stairs) has no level (None)."""
         for lv in self.levels:
             if (
                 abs(lv.navmap.floor_y - y) <= LEVEL_TOLERANCE
@@ -158,11 +158,11 @@ class MeshScene:
                 return lv
         surface = self.surface(agent_height) if self.levels else None
         if surface is not None and surface.links_floors:
+            if surface.on_stairs(y, LEVEL_TOLERANCE):
+                return None
             floors = surface.floor_heights
             near = floors[np.abs(floors - y) <= LEVEL_TOLERANCE]
-            if near.size == 0:
-                return None
-            y = float(near[np.argmin(np.abs(near - y))])
+            y = float(near[np.argmin(np.abs(near - y))]) if near.size else y
         return self.level(y, agent_height)
 
 
@@ -236,6 +236,12 @@ class MeshSimulator:
         if surface is None or not surface.links_floors:
             return None
         return surface.eroded_for(self.config.agent.radius + extra)
+
+    def surface_grid(self, radius: float) -> SurfaceGrid | None:
+        """The open scene's walkable surface eroded by ``radius`` when it links floors, else None (the
+        demo plans its paths over the stairs on a wider agent's surface)."""
+        surface = self._require_scene().surface(self.config.agent.height)
+        return surface.eroded_for(radius) if surface is not None and surface.links_floors else None
 
     def navmap(self, y: float, agent_height: float | None = None) -> NavMap:
         """The open scene's navigability map at floor height ``y`` (rasterised on first use)."""

@@ -160,29 +160,39 @@ class Surface:
         return index, labels
 
     @cached_property
-    def links_floors(self) -> bool:
-        """Whether some connected walkable surface rises more than :data:`FLOOR_LINK_RISE`."""
+    def _rises(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(lowest height, highest height, whether it links floors) per connected component."""
         index, labels = self._components
-        if labels.size == 0:
-            return False
+        n = int(labels.max()) + 1 if labels.size else 0
+        lo, hi = np.full(n, np.inf), np.full(n, -np.inf)
         hs = self.height[index >= 0]
-        lo = np.full(labels.max() + 1, np.inf)
-        hi = np.full(labels.max() + 1, -np.inf)
         np.minimum.at(lo, labels, hs)
         np.maximum.at(hi, labels, hs)
-        return bool(np.any(hi - lo > FLOOR_LINK_RISE))
+        return lo, hi, hi - lo > FLOOR_LINK_RISE
+
+    @cached_property
+    def links_floors(self) -> bool:
+        """Whether some connected walkable surface rises more than :data:`FLOOR_LINK_RISE`."""
+        return bool(self._rises[2].any())
 
     @cached_property
     def floor_heights(self) -> np.ndarray:
-        """Heights of the floors: where at least :data:`FLOOR_AREA` of walkable surface lies within
-        +-5 cm (a tread or a landing is smaller); one height per group of such heights closer than the
-        max climb, the one with the most area around it."""
-        hs = np.sort(self.height[np.isfinite(self.height)])
+        """Heights of the floors that stairs link: where at least :data:`FLOOR_AREA` of a linking
+        surface lies within +-5 cm (a tread or a landing is smaller, furniture tops link nothing); one
+        height per group of such heights closer than the max climb, the one with the most area."""
+        index, labels = self._components
+        hs = np.sort(self.height[index >= 0][self._rises[2][labels]])
         u = np.unique(np.round(hs, 2))
         area = (np.searchsorted(hs, u + 0.05, "right") - np.searchsorted(hs, u - 0.05)) * self.cell**2
         u, area = u[area >= FLOOR_AREA], area[area >= FLOOR_AREA]
         groups = np.split(np.arange(u.size), np.flatnonzero(np.diff(u) > self.max_climb) + 1)
         return np.array([float(u[g[np.argmax(area[g])]]) for g in groups if g.size])
+
+    def on_stairs(self, y: float, tolerance: float) -> bool:
+        """Whether height ``y`` is between the floors a linking surface joins and near none of them."""
+        lo, hi, linking = self._rises
+        between = bool(np.any(linking & (lo <= y) & (y <= hi)))
+        return between and not bool(np.any(np.abs(self.floor_heights - y) <= tolerance))
 
     def eroded_for(self, radius: float) -> SurfaceGrid:
         """The surface eroded by ``radius`` (cached: its distance fields are reused across queries)."""
@@ -354,6 +364,12 @@ class SurfaceGrid:
         )  # fmt: skip
         return float(frac), int(layer)
 
+    def reaches(self, a: np.ndarray, node: tuple[int, int, int], target: tuple[int, int, int]) -> bool:
+        """Whether the straight x-z line from ``a`` (on ``node``) ends on ``target`` itself, not on another
+        floor above or below its cell."""
+        frac, layer = self.walk(a, node, self.centre(target)[[0, 2]])
+        return frac >= 1.0 and layer == target[0]
+
     def height_after(self, a: np.ndarray, node: tuple[int, int, int], b: np.ndarray) -> float:
         """Surface height at x-z point ``b`` reached by walking from ``node`` at ``a``."""
         _, layer = self.walk(a, node, b)
@@ -442,9 +458,8 @@ class SurfaceGrid:
         own = self.locate(p, max_dy) == a
         start = np.asarray(p, dtype=np.float64)[[0, 2]] if own else self.centre(a)[[0, 2]]
         for node in reversed(walk):
-            target = self.centre(node)[[0, 2]]
-            if self.walk(start, a, target)[0] >= 1.0:
-                return target
+            if self.reaches(start, a, node):
+                return self.centre(node)[[0, 2]]
         return self.centre(walk[0])[[0, 2]] if walk else None
 
     def path(self, a: np.ndarray, b: np.ndarray, max_dist: float, max_dy: float) -> list[np.ndarray] | None:
@@ -458,7 +473,7 @@ class SurfaceGrid:
         while i < len(nodes) - 1:
             here = self.centre(nodes[i])[[0, 2]]
             j = len(nodes) - 1
-            while j > i + 1 and self.walk(here, nodes[i], self.centre(nodes[j])[[0, 2]])[0] < 1.0:
+            while j > i + 1 and not self.reaches(here, nodes[i], nodes[j]):
                 j -= 1
             i = j
             out.append(self.centre(nodes[i]))

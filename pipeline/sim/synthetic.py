@@ -18,6 +18,15 @@ WALL_T = 0.06
 """Each room has its own wall panels; two rooms' panels meet back to back (0.12 m walls)."""
 CEILING = 2.6
 DOOR_H = 2.05
+STOREY = 2.8
+"""Floor-to-floor height of a two-storey house: the upper floor's top is at y = 2.8."""
+RISER, TREAD, STAIR_WIDTH = 0.175, 0.25, 1.2
+"""The staircase: 16 risers of 0.175 m (habitat's max climb is 0.2 m), 0.25 m treads (35 deg, under the
+45 deg max slope), 1.2 m wide."""
+STAIR_START = 1.0
+"""The first riser's distance from the stair room's x0 wall (room to turn onto the stairs)."""
+STAIR_ROOM_WIDTH = 6.0
+"""A two-storey house's stair room is at least this wide: the run (3.75 m) plus the landings."""
 
 PALETTE: dict[str, list[tuple[int, int, int]]] = {
     "black": [(25, 25, 28), (40, 35, 30)],
@@ -90,10 +99,17 @@ class Room:
     lo: np.ndarray
     """(x, z) min corner."""
     hi: np.ndarray
+    level: int = 0
+    """Storey: 0 ground floor, 1 the floor above (its floor top at y = :data:`STOREY`)."""
 
     @property
     def center(self) -> np.ndarray:
         return (self.lo + self.hi) / 2
+
+    @property
+    def y(self) -> float:
+        """Height of the room's floor top."""
+        return self.level * STOREY
 
 
 @dataclass
@@ -116,13 +132,19 @@ class House:
     def room_at(self, xz: np.ndarray) -> int:
         return int(self.rooms_at(np.asarray(xz)[None])[0])
 
-    def rooms_at(self, xz: np.ndarray) -> np.ndarray:
-        """Room index of each (x, z) point (-1 outside every room; the first room wins on a shared wall)."""
+    def rooms_at(self, xz: np.ndarray, y: np.ndarray | None = None) -> np.ndarray:
+        """Room index of each (x, z) point (-1 outside every room; the first room wins on a shared wall);
+        with heights ``y``, only rooms of the storey each point is on count (else ground-floor rooms)."""
         out = np.full(len(xz), -1, dtype=np.int64)
+        level = np.zeros(len(xz), dtype=np.int64) if y is None else np.floor(np.asarray(y) / STOREY + 0.5)
         for r in reversed(self.rooms):
-            inside = np.all((xz >= r.lo) & (xz <= r.hi), axis=1)
+            inside = np.all((xz >= r.lo) & (xz <= r.hi), axis=1) & (level == r.level)
             out[inside] = r.index
         return out
+
+    @property
+    def storeys(self) -> int:
+        return 1 + max((r.level for r in self.rooms), default=0)
 
     def mesh(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """(vertices world (V,3), faces (F,3), vertex colours uint8 (V,3), face object ids (F,))."""
@@ -254,24 +276,75 @@ def _color_word(rgb: tuple[int, int, int]) -> str:
     return ""
 
 
-def build_house(name: str, rng: np.random.Generator) -> House:
-    """A house of 4-6 rooms on a 2 x (2|3) grid, connected through doorways."""
+def build_house(name: str, rng: np.random.Generator, two_storey: bool = False) -> House:
+    """A house of 4-6 rooms on a 2 x (2|3) grid, connected through doorways. ``two_storey``: a second
+    floor of as many rooms over the same grid (its own doorways and furniture), reached by a staircase
+    along the z0 wall of room 0 through an opening in the slab (a railing guards its open sides)."""
     ncols = int(rng.integers(2, 4))
     nrows = 2
     widths = rng.uniform(3.6, 5.4, ncols)
     depths = rng.uniform(3.6, 5.0, nrows)
+    if two_storey:
+        widths[0] = max(widths[0], STAIR_ROOM_WIDTH)
     xs = np.concatenate([[0.0], np.cumsum(widths)])
     zs = np.concatenate([[0.0], np.cumsum(depths)])
+    rooms, doors = _floor_plan(rng, xs, zs, KINDS_FIRST, KINDS_MORE, 0)
+    bld = _Builder(name, rng)
+    if not two_storey:
+        for room in rooms:
+            _build_room(bld, room, rooms, doors, xs, zs)
+        for d in doors:
+            _build_door(bld, d)
+        for room in rooms:
+            _furnish(bld, room, doors)
+        return House(name, rooms, doors, bld.objects)
+    stair = _stair_rect(rooms[0])
+    up_rooms, up_doors = _floor_plan(rng, xs, zs, KINDS_UP, KINDS_UP_MORE, len(rooms), level=1)
+    for plan_rooms, plan_doors in ((rooms, doors), (up_rooms, up_doors)):
+        first = len(bld.objects)
+        for room in plan_rooms:
+            _build_room(bld, room, plan_rooms, plan_doors, xs, zs, stair if room is plan_rooms[0] else None)
+        for d in plan_doors:
+            _build_door(bld, d)
+        # Keep furniture off the stairs, the landing at their top and the approach to their foot.
+        avoid = [(stair[0] - 1.0, stair[1], rooms[0].hi[0], stair[3] + 0.8)]
+        for room in plan_rooms:
+            _furnish(bld, room, plan_doors, avoid if room is plan_rooms[0] else [])
+        if plan_rooms is up_rooms:
+            _railing(bld, up_rooms[0], stair)
+            for o in bld.objects[first:]:
+                for part in o.parts:
+                    part.lo[1] += STOREY
+                    part.hi[1] += STOREY
+    _build_stairs(bld, rooms[0], stair)
+    return House(name, rooms + up_rooms, doors + up_doors, bld.objects)
+
+
+KINDS_UP = ["bedroom", "bedroom", "bathroom", "office"]
+KINDS_UP_MORE = ["bedroom", "office", "bathroom", "dining room"]
+
+
+def _floor_plan(
+    rng: np.random.Generator,
+    xs: np.ndarray,
+    zs: np.ndarray,
+    first: list[str],
+    more: list[str],
+    base: int,
+    level: int = 0,
+) -> tuple[list[Room], list[Door]]:
+    """Rooms on the grid ``xs`` x ``zs`` (indices from ``base``) and their doorways: a random spanning
+    tree of the room grid plus some extra connections."""
+    ncols, nrows = len(xs) - 1, len(zs) - 1
     n = ncols * nrows
-    kinds = list(KINDS_FIRST) + [KINDS_MORE[int(i)] for i in rng.permutation(len(KINDS_MORE))[: n - 4]]
+    kinds = list(first) + [more[int(i)] for i in rng.permutation(len(more))[: n - 4]]
     kinds = [kinds[int(i)] for i in rng.permutation(n)]
     rooms = []
     for r in range(nrows):
         for c in range(ncols):
             i = r * ncols + c
-            rooms.append(Room(i, kinds[i], np.array([xs[c], zs[r]]), np.array([xs[c + 1], zs[r + 1]])))
-
-    # Doorways: a random spanning tree of the room grid plus some extra connections.
+            lo, hi = np.array([xs[c], zs[r]]), np.array([xs[c + 1], zs[r + 1]])
+            rooms.append(Room(base + i, kinds[i], lo, hi, level))
     edges = []
     for r in range(nrows):
         for c in range(ncols):
@@ -301,16 +374,40 @@ def build_house(name: str, rng: np.random.Generator) -> House:
             else:  # stacked in z: wall along x at z = A.hi[1]
                 lo, hi = max(A.lo[0], B.lo[0]) + 0.5 + width / 2, min(A.hi[0], B.hi[0]) - 0.5 - width / 2
                 centre = np.array([rng.uniform(lo, hi), A.hi[1]])
-            doors.append(Door((a, b), centre, axis, width))
+            doors.append(Door((base + a, base + b), centre, axis, width))
+    return rooms, doors
 
-    bld = _Builder(name, rng)
-    for room in rooms:
-        _build_room(bld, room, rooms, doors, xs, zs)
-    for d in doors:
-        _build_door(bld, d)
-    for room in rooms:
-        _furnish(bld, room, doors)
-    return House(name, rooms, doors, bld.objects)
+
+def _stair_rect(room: Room) -> tuple[float, float, float, float]:
+    """(x0, z0, x1, z1) of the staircase's footprint in ``room``: along its z0 wall, rising toward +x."""
+    x0 = room.lo[0] + STAIR_START
+    z0 = room.lo[1] + WALL_T
+    return (x0, z0, x0 + _steps() * TREAD, z0 + STAIR_WIDTH)
+
+
+def _steps() -> int:
+    """Treads below the upper floor (the last riser climbs onto the slab)."""
+    return round(STOREY / RISER) - 1
+
+
+def _build_stairs(bld: _Builder, room: Room, rect: tuple[float, float, float, float]) -> None:
+    """Solid steps (mpcat40 ``stairs``) from the ground floor to the slab, and the wall above the
+    ground-floor wall where the opening cuts the slab."""
+    x0, z0, _x1, z1 = rect
+    o = bld.obj("stairs", room.index, "staircase")
+    col = bld.color(WOOD)
+    for k in range(1, _steps() + 1):
+        xa = x0 + (k - 1) * TREAD
+        o.parts.append(_box(xa, 0.0, z0, xa + TREAD, k * RISER, z1, col))
+
+
+def _railing(bld: _Builder, room: Room, rect: tuple[float, float, float, float]) -> None:
+    """A 1 m railing along the opening's open sides (its z1 side and its x0 end), in floor coordinates."""
+    x0, z0, x1, z1 = rect
+    o = bld.obj("railing", room.index, "railing")
+    col = bld.color(WOOD)
+    o.parts.append(_box(x0 - 0.05, 0.0, z1, x1, 1.0, z1 + 0.05, col))
+    o.parts.append(_box(x0 - 0.05, 0.0, z0, x0, 1.0, z1, col))
 
 
 def _wall_segments(room: Room, side: str, doors: list[Door]) -> list[tuple[float, float]]:
@@ -332,15 +429,27 @@ def _wall_segments(room: Room, side: str, doors: list[Door]) -> list[tuple[float
     return [(a, b) for a, b in segs if b - a > 1e-6]
 
 
-def _build_room(bld: _Builder, room: Room, rooms: list[Room], doors: list[Door], xs, zs) -> None:
+def _build_room(
+    bld: _Builder,
+    room: Room,
+    rooms: list[Room],
+    doors: list[Door],
+    xs,
+    zs,
+    opening: tuple[float, float, float, float] | None = None,
+) -> None:
+    """Floor, ceiling, walls (doorways cut) and windows of one room, in its storey's floor coordinates;
+    ``opening``: the stairwell, cut from the ceiling on the ground floor and from the floor above it."""
     x0, z0 = room.lo
     x1, z1 = room.hi
     floor = bld.obj("floor", room.index, "floor")
-    floor.parts.append(_box(x0, -0.05, z0, x1, 0.0, z1, bld.color(FLOOR_COLORS)))
+    fc = bld.color(FLOOR_COLORS)
+    for a, b, c, d in _cut((x0, z0, x1, z1), opening if room.level else None):
+        floor.parts.append(_box(a, -0.05, b, c, 0.0, d, fc))
     ceil = bld.obj("ceiling", room.index, "ceiling")
-    ceil.parts.append(
-        _box(x0, CEILING, z0, x1, CEILING + 0.05, z1, bld.color(["white", "light_gray", "beige"]))
-    )
+    cc = bld.color(["white", "light_gray", "beige"])
+    for a, b, c, d in _cut((x0, z0, x1, z1), None if room.level else opening):
+        ceil.parts.append(_box(a, CEILING, b, c, CEILING + 0.05, d, cc))
     wall = bld.obj("wall", room.index, "wall")
     wc = bld.color(WALL_COLORS)
     t = WALL_T
@@ -360,8 +469,22 @@ def _build_room(bld: _Builder, room: Room, rooms: list[Room], doors: list[Door],
             or (side == "z0" and z0 == zs[0])
             or (side == "z1" and z1 == zs[-1])
         )
-        if exterior and bld.rng.random() < 0.75:
+        if exterior and not (opening and side == "z0") and bld.rng.random() < 0.75:
             _window(bld, room, side)
+    if opening is not None and room.level == 0:  # close the wall up to the slab beside the stairwell
+        wall.parts.append(_box(opening[0], CEILING, z0, opening[2], STOREY, z0 + t, wc))
+
+
+def _cut(
+    rect: tuple[float, float, float, float], hole: tuple[float, float, float, float] | None
+) -> list[tuple[float, float, float, float]]:
+    """``rect`` (x0, z0, x1, z1), or the up to four rectangles around ``hole`` inside it."""
+    if hole is None:
+        return [rect]
+    x0, z0, x1, z1 = rect
+    hx0, hz0, hx1, hz1 = hole
+    parts = [(x0, z0, hx0, z1), (hx1, z0, x1, z1), (hx0, z0, hx1, hz0), (hx0, hz1, hx1, z1)]
+    return [p for p in parts if p[2] - p[0] > 1e-6 and p[3] - p[1] > 1e-6]
 
 
 def _window(bld: _Builder, room: Room, side: str) -> None:
@@ -430,8 +553,11 @@ def _build_door(bld: _Builder, d: Door) -> None:
         sill.parts.append(_box(cx - h, -0.05, cz - t, cx + h, 0.0, cz + t, (150, 110, 70)))
 
 
-def _furnish(bld: _Builder, room: Room, doors: list[Door]) -> None:
-    """Place the room kind's furniture against walls / in the centre, keeping doorways clear."""
+def _furnish(
+    bld: _Builder, room: Room, doors: list[Door], avoid: list[tuple[float, float, float, float]] = ()
+) -> None:
+    """Place the room kind's furniture against walls / in the centre, keeping doorways and the
+    rectangles ``avoid`` (x0, z0, x1, z1) clear."""
     rng = bld.rng
     t = WALL_T
     x0, z0 = room.lo + t
@@ -444,6 +570,7 @@ def _furnish(bld: _Builder, room: Room, doors: list[Door]) -> None:
             keep.append(
                 (cx - 1.3, cz - h, cx + 1.3, cz + h) if d.axis == 1 else (cx - h, cz - 1.3, cx + h, cz + 1.3)
             )
+    keep.extend(avoid)
     placed: list[tuple[float, float, float, float]] = []
     wall_used: list[tuple[str, float, float, float, float]] = []  # hung items: side, along range, y range
     items = list(FURNITURE[room.kind])
