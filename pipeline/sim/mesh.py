@@ -138,13 +138,12 @@ class MeshScene:
         self.levels.append(lv)
         return lv
 
-    def surface(self, agent_height: float, build: bool = True) -> Surface | None:
-        """The layered walkable surface of every floor and staircase (rasterised on first use; with
-        ``build=False`` only if it already was)."""
+    def surface(self, agent_height: float) -> Surface:
+        """The layered walkable surface of every floor and staircase (rasterised on first use)."""
         key = round(agent_height, 6)
-        if key not in self._surfaces and build:
+        if key not in self._surfaces:
             self._surfaces[key] = build_surface(self.caster.cast, (self.lo, self.hi), agent_height)
-        return self._surfaces.get(key)
+        return self._surfaces[key]
 
     def find_level(self, y: float, agent_height: float) -> _Level | None:
         """The floor level a position at height ``y`` belongs to. A new level's height is ``y`` itself,
@@ -156,8 +155,8 @@ class MeshScene:
                 and lv.navmap.agent_height >= agent_height - 1e-6
             ):
                 return lv
-        surface = self.surface(agent_height) if self.levels else None
-        if surface is not None and surface.links_floors:
+        surface = self.surface(agent_height)
+        if surface.links_floors:
             if surface.on_stairs(y, LEVEL_TOLERANCE):
                 return None
             floors = surface.floor_heights
@@ -229,11 +228,11 @@ class MeshSimulator:
         grid = lv.grid(self.config.agent.radius)
         return grid if grid.free_point(float(p[0]), float(p[2])) else None
 
-    def _surface_grid(self, extra: float = 0.0, build: bool = True) -> SurfaceGrid | None:
+    def _surface_grid(self, extra: float = 0.0) -> SurfaceGrid | None:
         """The scene's layered surface eroded for the agent when it links floors (multi-floor scenes),
         else None: single-floor scenes navigate on their level grids alone."""
-        surface = self._require_scene().surface(self.config.agent.height, build)
-        if surface is None or not surface.links_floors:
+        surface = self._require_scene().surface(self.config.agent.height)
+        if not surface.links_floors:
             return None
         return surface.eroded_for(self.config.agent.radius + extra)
 
@@ -241,7 +240,7 @@ class MeshSimulator:
         """The open scene's walkable surface eroded by ``radius`` when it links floors, else None (the
         demo plans its paths over the stairs on a wider agent's surface)."""
         surface = self._require_scene().surface(self.config.agent.height)
-        return surface.eroded_for(radius) if surface is not None and surface.links_floors else None
+        return surface.eroded_for(radius) if surface.links_floors else None
 
     def navmap(self, y: float, agent_height: float | None = None) -> NavMap:
         """The open scene's navigability map at floor height ``y`` (rasterised on first use)."""
@@ -318,7 +317,7 @@ class MeshSimulator:
         p, xz, d = self._position, self._position[[0, 2]], self._forward_vector()
         level = self._on_level(p)
         if level is not None and level.free_segment(xz, xz + d) >= 1.0:
-            self._position = self._surface_point(xz, xz + d, self._surface_grid(build=False))
+            self._position = self._surface_point(xz, xz + d, self._surface_grid())
             return False
         surface = self._surface_grid()
         node = surface.locate(p, LEVEL_TOLERANCE) if surface is not None else None

@@ -34,6 +34,8 @@ NAV_CELL = 0.05
 """Grid cell (metres)."""
 MAX_CLIMB = 0.2
 """Obstacles lower than this above the floor do not block (habitat's navmesh agent_max_climb)."""
+MAX_SLOPE_DEG = 45.0
+"""Steeper surfaces are not floor (habitat's navmesh agent_max_slope)."""
 FLOOR_TOLERANCE = 0.15
 """A downward ray hitting within this below the floor height counts as floor."""
 MAX_GRAPH_NODES = 1000
@@ -154,10 +156,11 @@ def build_navmap(
 ) -> NavMap:
     """Rasterise a mesh's navigable floor at ``floor_y``.
 
-    Downward rays from the agent's head height find the floor (first hit near ``floor_y``) or an
-    overhanging obstacle (first hit inside the body slab). Vertical surfaces are invisible to vertical
-    rays, so horizontal rays swept along every grid row and column at ``sweeps`` heights in the slab mark
-    each cell a wall, a door leaf or a chair back passes through.
+    Downward rays from the agent's head height find the floor (first hit near ``floor_y`` on a surface
+    no steeper than ``MAX_SLOPE_DEG``) or an overhanging obstacle (first hit inside the body slab).
+    Vertical surfaces are invisible to vertical rays, so horizontal rays swept along every grid row and
+    column at ``sweeps`` heights in the slab mark each cell a wall, a door leaf or a chair back passes
+    through.
     """
     lo, hi = (np.asarray(b, dtype=np.float64) for b in bounds)
     origin = np.array([lo[0], lo[2]]) - cell
@@ -168,9 +171,13 @@ def build_navmap(
     gx, gz = np.meshgrid(xs, zs)
     top = floor_y + agent_height
     o = np.stack([gx.ravel(), np.full(gx.size, top), gz.ravel()], axis=1)
-    t, _ = cast(o, np.broadcast_to([0.0, -1.0, 0.0], o.shape).copy())
+    t, normal = cast(o, np.broadcast_to([0.0, -1.0, 0.0], o.shape).copy())
     hit_y = top - t
-    floor = (hit_y >= floor_y - FLOOR_TOLERANCE) & (hit_y <= floor_y + MAX_CLIMB)
+    normal = np.asarray(normal, dtype=np.float64).reshape(-1, 3)
+    flat = (
+        np.abs(normal[:, 1]) >= math.cos(math.radians(MAX_SLOPE_DEG)) * np.linalg.norm(normal, axis=1) - 1e-6
+    )
+    floor = (hit_y >= floor_y - FLOOR_TOLERANCE) & (hit_y <= floor_y + MAX_CLIMB) & flat
     free = floor.reshape(rows, cols)
 
     blocked = np.zeros_like(free)

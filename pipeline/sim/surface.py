@@ -28,14 +28,14 @@ import numpy as np
 from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import connected_components, dijkstra
 
-from solnav.pipeline.sim.navmap import MAX_CLIMB, NAV_CELL, CastFn, multi_hits
+from solnav.pipeline.sim.navmap import MAX_CLIMB, MAX_SLOPE_DEG, NAV_CELL, CastFn, multi_hits
 
-MAX_SLOPE_DEG = 45.0
-"""Steeper surfaces are not walkable (habitat's navmesh agent_max_slope)."""
 MAX_LAYERS = 6
 """Walkable heights kept per cell (floors, treads, furniture tops, the floors above)."""
 SWEEP_STEP = 0.1
 """Vertical spacing (m) of the horizontal rays that find walls, risers and door leaves in the body slab."""
+SWEEP_BATCH = 16
+"""Sweep heights cast together (bounds the memory of the marks on large scenes)."""
 MERGE = 0.02
 """Hits this close vertically are one surface (coincident faces of touching boxes)."""
 FLOOR_LINK_RISE = 1.0
@@ -248,35 +248,43 @@ def build_surface(
     order = np.lexsort((-pts[:, 1], ray))
     spans = np.full((MAX_LAYERS, rows * cols), np.nan)
     _span_kernel(ray[order], pts[order, 1], walk[order], float(agent_height), MERGE, spans)
-    spans = spans.reshape(MAX_LAYERS, rows, cols)
+    # float32 ray hits put a floor at y = 0 some 1e-7 m off; heights are kept to 0.1 mm (+ 0.0: no -0.0)
+    spans = np.round(spans.reshape(MAX_LAYERS, rows, cols), 4) + 0.0
 
     sweeps = np.arange(lo[1] + max_climb, hi[1] + SWEEP_STEP, SWEEP_STEP)
-    marked = np.zeros((len(sweeps), rows, cols), dtype=bool)
-    for along, n in ((xs, cols), (zs, rows)):  # one batch of rays per direction, all heights at once
-        ys = np.repeat(sweeps, n)
-        across = np.tile(along, len(sweeps))
-        if n == rows:
-            orig, direction = np.stack([np.full(ys.size, origin[0] - 1.0), ys, across], axis=1), [1.0, 0, 0]
-        else:
-            orig, direction = np.stack([across, ys, np.full(ys.size, origin[1] - 1.0)], axis=1), [0, 0, 1.0]
-        ray, p, _ = multi_hits(cast, orig, np.array(direction))
-        c = np.floor((p[:, 0] - origin[0]) / cell).astype(np.int64)
-        r = np.floor((p[:, 2] - origin[1]) / cell).astype(np.int64)
-        ok = (r >= 0) & (r < rows) & (c >= 0) & (c < cols)
-        marked[ray[ok] // n, r[ok], c[ok]] = True
-    cum = np.concatenate([np.zeros((1, rows, cols), np.int32), np.cumsum(marked, axis=0, dtype=np.int32)])
     finite = np.isfinite(spans)
     h = np.where(finite, spans, 0.0)
     s0 = np.searchsorted(sweeps, h + max_climb + 0.05 - 1e-9)
     s1 = np.searchsorted(sweeps, h + agent_height - 0.05 + 1e-9)
-    rr, cc = (
-        np.broadcast_to(np.arange(rows)[:, None], (rows, cols)),
-        np.broadcast_to(np.arange(cols), (rows, cols)),
-    )
-    blocked = (cum[s1, rr[None], cc[None]] - cum[s0, rr[None], cc[None]]) > 0
+    blocked = np.zeros(spans.shape, dtype=bool)
+    for k0 in range(0, len(sweeps), SWEEP_BATCH):
+        heights = sweeps[k0 : k0 + SWEEP_BATCH]
+        marked = _sweep(cast, origin, cell, xs, zs, heights)
+        for k in range(len(heights)):
+            blocked |= marked[k][None] & (s0 <= k0 + k) & (k0 + k < s1)
     spans = np.sort(np.where(finite & ~blocked, spans, np.nan), axis=0)
     keep = np.isfinite(spans).any(axis=(1, 2))
     return Surface(origin, cell, spans[keep] if keep.any() else spans[:1], max_climb)
+
+
+def _sweep(
+    cast: CastFn, origin: np.ndarray, cell: float, xs: np.ndarray, zs: np.ndarray, heights: np.ndarray
+) -> np.ndarray:
+    """bool (heights, rows, cols): cells that horizontal rays along every row and column at each height
+    hit something in (one batch of rays per direction)."""
+    rows, cols = len(zs), len(xs)
+    marked = np.zeros((len(heights), rows, cols), dtype=bool)
+    for along_x in (True, False):  # rays along x, one per row; rays along z, one per column
+        n = rows if along_x else cols
+        ys, across = np.repeat(heights, n), np.tile(zs if along_x else xs, len(heights))
+        start = np.full(ys.size, (origin[0] if along_x else origin[1]) - 1.0)
+        orig = np.stack([start, ys, across] if along_x else [across, ys, start], axis=1)
+        ray, p, _ = multi_hits(cast, orig, np.array([1.0, 0.0, 0.0] if along_x else [0.0, 0.0, 1.0]))
+        c = np.floor((p[:, 0] - origin[0]) / cell).astype(np.int64)
+        r = np.floor((p[:, 2] - origin[1]) / cell).astype(np.int64)
+        ok = (r >= 0) & (r < rows) & (c >= 0) & (c < cols)
+        marked[ray[ok] // n, r[ok], c[ok]] = True
+    return marked
 
 
 class SurfaceGrid:
