@@ -172,6 +172,43 @@ def test_only_slopes_up_to_45_degrees_are_walkable(tmp_path: Path, slope: float,
         assert end[1] == 0.0 and end[0] < FOOT and math.isinf(geo)
 
 
+def _quad(x0: float, x1: float, z0: float, z1: float, y0: float, y1: float) -> list[list[list[float]]]:
+    """Two navmesh detail triangles over [x0, x1] x [z0, z1], rising linearly from y0 to y1 along x."""
+    a, b, c, d = [x0, y0, z0], [x1, y1, z0], [x1, y1, z1], [x0, y0, z1]
+    return [[a, b, c], [a, c, d]]
+
+
+def test_navmesh_stair_polygons_connect_the_floors(tmp_path: Path) -> None:
+    """Recast bakes stairs into ramp polygons joined to both floors; a scene with a ``.navmesh`` takes
+    its levels and its surface from those polygons (here a hand-made navmesh baked for radius 0.1)."""
+    from solnav.pipeline.sim.navmesh import NavMesh, navmesh_surface
+
+    tris = (
+        _quad(0, 2, 0, 3, 0, 0) + _quad(2, 8, 1.4, 3, 0, 0)  # ground floor, beside and before the stairs
+        + _quad(2, 6, 0.1, 1.1, 0, STOREY)  # the stairs' ramp
+        + _quad(6, 8, 0, 3, STOREY, STOREY) + _quad(0, 6, 1.4, 3, STOREY, STOREY)  # the floor above
+    )  # fmt: skip
+    settings = {"agent_radius": 0.1, "agent_height": 1.5, "agent_max_climb": 0.2}
+    owner = np.zeros(len(tris), int)
+    mesh = NavMesh(tmp_path / "x.navmesh", np.zeros((0, 3)), [], np.array(tris, float), owner, settings)
+    surface = navmesh_surface(mesh, 0.05)
+    assert surface.links_floors and surface.floor_heights.tolist() == [0.0, STOREY]
+    glb, _ = stair_scene(tmp_path, 0.175)  # renders; navigation comes from the navmesh
+    sim = _sim(glb)
+    sim.scene.navmesh, sim.scene.levels = mesh, []
+    a, b = np.array([0.5, 0.0, 0.6]), np.array([7.5, STOREY, 0.6])
+    expected = (2.0 - 0.5) + math.hypot(4.0, STOREY) + (7.5 - 6.0)
+    assert sim.geodesic_distance(a, b) == pytest.approx(expected, rel=0.02)
+    assert sim.geodesic_distance(a, np.array([7.5, 0.0, 2.0])) == pytest.approx(
+        math.hypot(7.0, 1.4), rel=0.02
+    )
+    sim.set_pose(Pose(a, -math.pi / 2))
+    path = _walk(sim, 30)
+    assert not any(c for _, c in path[:-1]) and path[-1][0][1] == pytest.approx(STOREY)
+    on_ramp = [p for p, _ in path if 2.1 < p[0] < 5.9]
+    assert on_ramp and all(p[1] == pytest.approx((p[0] - 2.0) / 4.0 * STOREY, abs=0.02) for p in on_ramp)
+
+
 # ------------------------------------------------------------------------------- the two-storey demo
 
 

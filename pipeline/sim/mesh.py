@@ -35,7 +35,7 @@ from solnav.pipeline.obs.actions import Action
 from solnav.pipeline.obs.semantics import MPCAT40
 from solnav.pipeline.sim.base import Observation, Pose, SimConfig
 from solnav.pipeline.sim.navmap import NAV_CELL, NavGrid, NavMap, build_navmap
-from solnav.pipeline.sim.navmesh import navmesh_navmap, read_navmesh
+from solnav.pipeline.sim.navmesh import navmesh_navmap, navmesh_surface, read_navmesh
 from solnav.pipeline.sim.scene_io import (
     UNLABELED,
     VOID,
@@ -139,10 +139,14 @@ class MeshScene:
         return lv
 
     def surface(self, agent_height: float) -> Surface:
-        """The layered walkable surface of every floor and staircase (rasterised on first use)."""
+        """The layered walkable surface of every floor and staircase, from the scene's ``.navmesh`` when it
+        has one, else rasterised from the mesh (on first use)."""
         key = round(agent_height, 6)
         if key not in self._surfaces:
-            self._surfaces[key] = build_surface(self.caster.cast, (self.lo, self.hi), agent_height)
+            if self.navmesh is not None:
+                self._surfaces[key] = navmesh_surface(self.navmesh, NAV_CELL)
+            else:
+                self._surfaces[key] = build_surface(self.caster.cast, (self.lo, self.hi), agent_height)
         return self._surfaces[key]
 
     def find_level(self, y: float, agent_height: float) -> _Level | None:

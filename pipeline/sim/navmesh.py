@@ -28,7 +28,8 @@ from pathlib import Path
 import numpy as np
 
 from solnav.pipeline.errors import PipelineError
-from solnav.pipeline.sim.navmap import NavMap
+from solnav.pipeline.sim.navmap import MAX_CLIMB, NavMap
+from solnav.pipeline.sim.surface import MAX_LAYERS, MERGE, Surface
 
 SET_MAGIC = 0x4D534554  # 'MSET'
 TILE_MAGIC = 0x444E4156  # 'DNAV'
@@ -206,3 +207,60 @@ def navmesh_navmap(mesh: NavMesh, floor_y: float, cell: float, tolerance: float)
     height = float(mesh.settings.get("agent_height", np.inf))
     radius = float(mesh.settings.get("agent_radius", 0.0))
     return NavMap(origin, cell, float(floor_y), height, free, eroded_by=radius)
+
+
+def _cells_in_triangle(
+    t: np.ndarray, origin: np.ndarray, cell: float, shape: tuple[int, int]
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(rows, cols, surface heights) of the cells whose centre lies in detail triangle ``t`` (3, 3)."""
+    rows, cols = shape
+    xz = t[:, [0, 2]]
+    c0, r0 = np.floor((xz.min(axis=0) - origin) / cell).astype(int)
+    c1, r1 = np.ceil((xz.max(axis=0) - origin) / cell).astype(int)
+    cc, rr = np.meshgrid(np.arange(max(c0, 0), min(c1 + 1, cols)), np.arange(max(r0, 0), min(r1 + 1, rows)))
+    cc, rr = cc.ravel(), rr.ravel()
+    p = origin + (np.stack([cc, rr], axis=1) + 0.5) * cell
+    a, b, c = xz
+    area2 = (b[0] - a[0]) * (c[1] - a[1]) - (b[1] - a[1]) * (c[0] - a[0])
+    if abs(area2) < 1e-12 or cc.size == 0:
+        return rr[:0], cc[:0], np.zeros(0)
+    # Edge functions: twice the signed areas opposite each corner, i.e. barycentric weights * area2.
+    wc = (b[0] - a[0]) * (p[:, 1] - a[1]) - (b[1] - a[1]) * (p[:, 0] - a[0])
+    wa = (c[0] - b[0]) * (p[:, 1] - b[1]) - (c[1] - b[1]) * (p[:, 0] - b[0])
+    wb = (a[0] - c[0]) * (p[:, 1] - c[1]) - (a[1] - c[1]) * (p[:, 0] - c[0])
+    w = np.stack([wa, wb, wc]) / area2
+    inside = np.all(w >= -1e-9, axis=0)
+    return rr[inside], cc[inside], (w[:, inside] * t[:, 1, None]).sum(axis=0)
+
+
+def navmesh_surface(mesh: NavMesh, cell: float) -> Surface:
+    """The navmesh's detail triangles on every floor as one layered :class:`~pipeline.sim.surface.Surface`:
+    a cell holds the surface height of each triangle over its centre (one per floor). Recast bakes
+    stairs into ramp polygons joined to both floors, so the surface links them the way habitat's
+    pathfinder does; the navmesh's own clearance is kept (``eroded_by`` = its agent radius)."""
+    tri = mesh.triangles
+    if len(tri) == 0:
+        raise PipelineError(f"{mesh.path}: the navmesh has no polygons")
+    lo, hi = tri[:, :, [0, 2]].min(axis=(0, 1)), tri[:, :, [0, 2]].max(axis=(0, 1))
+    origin = np.floor(lo / cell) * cell - cell
+    cols, rows = (np.ceil((hi - origin) / cell).astype(int) + 2).tolist()
+    parts = [_cells_in_triangle(t, origin, cell, (rows, cols)) for t in tri]
+    r = np.concatenate([q[0] for q in parts])
+    c = np.concatenate([q[1] for q in parts])
+    h = np.concatenate([q[2] for q in parts])
+    key = r * cols + c
+    order = np.lexsort((h, key))
+    key, h = key[order], h[order]
+    # One height per cell and floor: drop a height within MERGE above the previous one of its cell.
+    new = np.ones(len(key), dtype=bool)
+    new[1:] = (key[1:] != key[:-1]) | (h[1:] - h[:-1] > MERGE)
+    key, h = key[new], h[new]
+    first = np.searchsorted(key, key)
+    layer = np.arange(len(key)) - first
+    keep = layer < MAX_LAYERS
+    height = np.full((MAX_LAYERS, rows * cols), np.nan)
+    height[layer[keep], key[keep]] = np.round(h[keep], 4) + 0.0
+    nl = int(layer[keep].max()) + 1
+    radius = float(mesh.settings.get("agent_radius", 0.0))
+    climb = float(mesh.settings.get("agent_max_climb", MAX_CLIMB))
+    return Surface(origin, cell, height[:nl].reshape(nl, rows, cols), climb, eroded_by=radius)

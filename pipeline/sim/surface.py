@@ -123,6 +123,8 @@ class Surface:
     height: np.ndarray
     """float (layers, rows, cols): walkable surface heights ascending per cell, NaN where none."""
     max_climb: float = MAX_CLIMB
+    eroded_by: float = 0.0
+    """Clearance already in the surface (a habitat navmesh is baked for an agent radius)."""
     _grids: dict[float, SurfaceGrid] = field(default_factory=dict, repr=False, compare=False)
 
     @cached_property
@@ -179,14 +181,14 @@ class Surface:
     def floor_heights(self) -> np.ndarray:
         """Heights of the floors that stairs link: where at least :data:`FLOOR_AREA` of a linking
         surface lies within +-5 cm (a tread or a landing is smaller, furniture tops link nothing); one
-        height per group of such heights closer than the max climb, the one with the most area."""
+        height per group of such heights closer than the max climb, the most common one (to 1 cm)."""
         index, labels = self._components
         hs = np.sort(self.height[index >= 0][self._rises[2][labels]])
-        u = np.unique(np.round(hs, 2))
+        u, count = np.unique(np.round(hs, 2), return_counts=True)
         area = (np.searchsorted(hs, u + 0.05, "right") - np.searchsorted(hs, u - 0.05)) * self.cell**2
-        u, area = u[area >= FLOOR_AREA], area[area >= FLOOR_AREA]
+        u, count = u[area >= FLOOR_AREA], count[area >= FLOOR_AREA]
         groups = np.split(np.arange(u.size), np.flatnonzero(np.diff(u) > self.max_climb) + 1)
-        return np.array([float(u[g[np.argmax(area[g])]]) for g in groups if g.size])
+        return np.array([float(u[g[np.argmax(count[g])]]) for g in groups if g.size])
 
     def on_stairs(self, y: float, tolerance: float) -> bool:
         """Whether height ``y`` is between the floors a linking surface joins and near none of them."""
@@ -298,7 +300,8 @@ class SurfaceGrid:
         self.height = surface.height
         links = surface.links
         ok = np.isfinite(surface.height)
-        need = int(math.ceil(float(radius) / self.cell + 0.5 - 1e-9)) if radius > 0 else 1
+        radius = max(float(radius) - surface.eroded_by, 0.0)
+        need = int(math.ceil(radius / self.cell + 0.5 - 1e-9)) if radius > 0 else 1
         nl, rows, cols = ok.shape
         for _ in range(need - 1):
             pad = np.pad(ok, ((0, 0), (1, 1), (1, 1)), constant_values=False)
