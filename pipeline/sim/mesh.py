@@ -11,10 +11,13 @@ grids (L = 12 for 6/4/2), k x k pixels of every refinement cell, at the centres 
 of the cell (deterministic). The result is an (L*k) x (L*k) image whose k x k blocks are those samples,
 so the grid extractor applied to it gives per-cell statistics of the full frame.
 
-Navigation runs on a :class:`~pipeline.sim.navmap.NavMap`: rasterised from habitat's ``{scene}.navmesh``
-beside the ``.glb`` when there is one (its polygons, already eroded for the agent radius it was baked
-for), else read from ``{scene}.navmap.npz`` (the demo writes one) or rasterised from the mesh at the
-agent's floor height.
+Navigation runs on one :class:`~pipeline.sim.navmap.NavMap` per floor level: rasterised from habitat's
+``{scene}.navmesh`` beside the ``.glb`` when there is one (its polygons, already eroded for the agent
+radius it was baked for), else read from ``{scene}.navmap.npz`` (the demo writes one) or rasterised
+from the mesh at the agent's floor height. Floors are joined by the scene's layered walkable surface
+(:class:`~pipeline.sim.surface.Surface`, from the same navmesh or the mesh): where it links floors (a
+staircase), steps the floor map blocks and steps on the stairs are taken on it with y following its
+height, and geodesics between floors are measured over it; single-floor scenes never use it.
 """
 
 from __future__ import annotations

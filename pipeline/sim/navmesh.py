@@ -16,7 +16,9 @@ Layout (little-endian; found by reading habitat-sim 0.3.3's output against Detou
   off-mesh connections (36 bytes).
 
 Coordinates are habitat's world frame (y up). Detail triangles index the polygon's own vertices first,
-then its detail vertices, and carry the exact surface heights.
+then its detail vertices, and carry the exact surface heights. :func:`navmesh_navmap` rasterises one
+floor level of them into a :class:`~pipeline.sim.navmap.NavMap`; :func:`navmesh_surface` rasterises
+all of them, stair ramps included, into the layered surface that connects the levels.
 """
 
 from __future__ import annotations
