@@ -8,13 +8,13 @@ Layout (``docs/contracts.md``)::
     {out}/datasets/RxR_VLNCE_synthetic/{split}/{split}_{role}.json.gz | ..._{role}_gt.json.gz  (fmt="rxr")
 
 Scenes are stored z-up like MP3D, so reading them goes through the real loader's axis transform. Each
-trajectory is a shortest path (visibility graph on the navigability map, eroded for the widest preset
-agent) from a room to a room one or two doorways away, 5-15 m long; its gt actions come from the greedy
-follower of the format's action space (R2R: 15 deg, RxR: 30 deg) stepping the mesh backend, so replaying
-them reproduces ``locations`` exactly. In a two-storey house (``generate(two_storey=...)``) every path
-goes between the floors over the stairs: planned on the walkable surface (3D points; positions carry
-each floor's y and the treads' heights) and measured with cross-floor geodesics. ``episodes_per_scene`` counts trajectories; each gets up to three
-templated instructions (R2R) or one guide and one follower instruction (RxR). Everything is seeded:
+trajectory is a shortest path (visibility graph on the navigability map, eroded for the widest preset agent)
+from a room to a room one or two doorways away, 5-15 m long; its gt actions come from the greedy follower of
+the format's action space (R2R: 15 deg, RxR: 30 deg) stepping the mesh backend, so replaying them reproduces
+``locations`` exactly. In a two-storey house (``generate(two_storey=...)``) every path goes between the floors
+over the stairs: planned on the walkable surface (3D points; positions carry each floor's y and the treads'
+heights) and measured with cross-floor geodesics. ``episodes_per_scene`` counts trajectories; each gets up to
+three templated instructions (R2R) or one guide and one follower instruction (RxR). Everything is seeded:
 the same arguments give byte-identical files.
 """
 

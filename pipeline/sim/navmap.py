@@ -1,10 +1,11 @@
 """Navigability maps and geodesic distances for the mesh backend.
 
-A :class:`NavMap` is a 2D grid over the world x-z plane at one floor height: a cell is *free* when the
-floor is there (a surface no steeper than ``MAX_SLOPE_DEG``) and nothing occupies the agent's body slab
-above it (from ``max_climb`` to the agent height). Stairs are obstacles in it; what joins floors is the
-layered :class:`~pipeline.sim.surface.Surface`. It is built from the scene mesh by ray casting, so the same code serves the synthetic demo and
-real MP3D stages (habitat-sim uses a Recast navmesh instead; ours is the embedded equivalent).
+A :class:`NavMap` is a 2D grid over the world x-z plane at one floor height: a cell is *free* when the floor
+is there (a surface no steeper than ``MAX_SLOPE_DEG``) and nothing occupies the agent's body slab above it
+(from ``max_climb`` to the agent height). Stairs are obstacles in it; what joins floors is the layered
+:class:`~pipeline.sim.surface.Surface`. It is built from the scene mesh by ray casting, so the same code
+serves the synthetic demo and real MP3D stages (habitat-sim uses a Recast navmesh instead; ours is the
+embedded equivalent).
 
 A :class:`NavGrid` is a map eroded by the agent radius. The free region is the union of its cells'
 squares; shortest paths in such a region bend only at convex obstacle corners, so geodesic distances

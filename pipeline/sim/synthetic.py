@@ -1,10 +1,10 @@
 """Procedural houses for the demo: rooms on a grid, walls with doorways, doors, windows, furniture.
 
-Everything is built from axis-aligned boxes in the habitat world frame (y up, metres, floor top at
-y = 0; a two-storey house's upper floor top at y = :data:`STOREY`, reached by a staircase of solid
-steps through an opening in the slab); :mod:`pipeline.sim.demo` writes them in MP3D's z-up file frame. Every box is one part of a
-``.house`` object with an mpcat40 category and one colour from :data:`PALETTE`, whose entries cover every
-name of the default colour table.
+Everything is built from axis-aligned boxes in the habitat world frame (y up, metres, floor top at y = 0; a
+two-storey house's upper floor top at y = :data:`STOREY`, reached by a staircase of solid steps through an
+opening in the slab); :mod:`pipeline.sim.demo` writes them in MP3D's z-up file frame. Every box is one part
+of a ``.house`` object with an mpcat40 category and one colour from :data:`PALETTE`, whose entries cover
+every name of the default colour table.
 """
 
 from __future__ import annotations
