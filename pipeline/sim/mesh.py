@@ -222,11 +222,6 @@ class MeshSimulator:
         lv = self._require_scene().level(y, self.config.agent.height)
         return lv.grid(self.config.agent.radius + extra)
 
-    def _level_grid(self, y: float, extra: float = 0.0) -> NavGrid | None:
-        """The grid of the floor level at height ``y`` (None on stairs, see :meth:`MeshScene.find_level`)."""
-        lv = self._require_scene().find_level(y, self.config.agent.height)
-        return None if lv is None else lv.grid(self.config.agent.radius + extra)
-
     def _on_level(self, p: np.ndarray) -> NavGrid | None:
         """The level grid ``p`` stands on (within LEVEL_TOLERANCE of its floor, on a free cell), or None."""
         lv = self._require_scene().find_level(float(p[1]), self.config.agent.height)
