@@ -23,10 +23,12 @@ all of them, stair ramps included, into the layered surface that connects the le
 
 from __future__ import annotations
 
+import math
 import struct
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import numba
 import numpy as np
 
 from solnav.pipeline.errors import PipelineError
@@ -211,28 +213,53 @@ def navmesh_navmap(mesh: NavMesh, floor_y: float, cell: float, tolerance: float)
     return NavMap(origin, cell, float(floor_y), height, free, eroded_by=radius)
 
 
-def _cells_in_triangle(
-    t: np.ndarray, origin: np.ndarray, cell: float, shape: tuple[int, int]
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(rows, cols, surface heights) of the cells whose centre lies in detail triangle ``t`` (3, 3)."""
-    rows, cols = shape
-    xz = t[:, [0, 2]]
-    c0, r0 = np.floor((xz.min(axis=0) - origin) / cell).astype(int)
-    c1, r1 = np.ceil((xz.max(axis=0) - origin) / cell).astype(int)
-    cc, rr = np.meshgrid(np.arange(max(c0, 0), min(c1 + 1, cols)), np.arange(max(r0, 0), min(r1 + 1, rows)))
-    cc, rr = cc.ravel(), rr.ravel()
-    p = origin + (np.stack([cc, rr], axis=1) + 0.5) * cell
-    a, b, c = xz
-    area2 = (b[0] - a[0]) * (c[1] - a[1]) - (b[1] - a[1]) * (c[0] - a[0])
-    if abs(area2) < 1e-12 or cc.size == 0:
-        return rr[:0], cc[:0], np.zeros(0)
-    # Edge functions: twice the signed areas opposite each corner, i.e. barycentric weights * area2.
-    wc = (b[0] - a[0]) * (p[:, 1] - a[1]) - (b[1] - a[1]) * (p[:, 0] - a[0])
-    wa = (c[0] - b[0]) * (p[:, 1] - b[1]) - (c[1] - b[1]) * (p[:, 0] - b[0])
-    wb = (a[0] - c[0]) * (p[:, 1] - c[1]) - (a[1] - c[1]) * (p[:, 0] - c[0])
-    w = np.stack([wa, wb, wc]) / area2
-    inside = np.all(w >= -1e-9, axis=0)
-    return rr[inside], cc[inside], (w[:, inside] * t[:, 1, None]).sum(axis=0)
+@numba.njit(cache=True)
+def _raster_kernel(tri, ox, oz, cell, merge, out):  # pragma: no cover - compiled
+    """Write the height of every detail triangle (T, 3, 3) at each cell centre it covers into ``out``
+    (layers, rows, cols; NaN = empty), ascending per cell; a height within ``merge`` of one already there
+    is the same surface; past the last layer the highest heights are dropped (numba: a python loop over
+    a real navmesh's tens of thousands of triangles takes seconds)."""
+    nl, rows, cols = out.shape
+    for k in range(tri.shape[0]):
+        ax, ay, az = tri[k, 0, 0], tri[k, 0, 1], tri[k, 0, 2]
+        bx, by, bz = tri[k, 1, 0], tri[k, 1, 1], tri[k, 1, 2]
+        cx, cy, cz = tri[k, 2, 0], tri[k, 2, 1], tri[k, 2, 2]
+        area2 = (bx - ax) * (cz - az) - (bz - az) * (cx - ax)
+        if abs(area2) < 1e-12:
+            continue
+        c0 = max(int(math.floor((min(ax, bx, cx) - ox) / cell)), 0)
+        c1 = min(int(math.ceil((max(ax, bx, cx) - ox) / cell)), cols - 1)
+        r0 = max(int(math.floor((min(az, bz, cz) - oz) / cell)), 0)
+        r1 = min(int(math.ceil((max(az, bz, cz) - oz) / cell)), rows - 1)
+        for r in range(r0, r1 + 1):
+            pz = oz + (r + 0.5) * cell
+            for c in range(c0, c1 + 1):
+                px = ox + (c + 0.5) * cell
+                # Barycentric weights from the edge functions (twice the signed sub-triangle areas).
+                wc = ((bx - ax) * (pz - az) - (bz - az) * (px - ax)) / area2
+                wa = ((cx - bx) * (pz - bz) - (cz - bz) * (px - bx)) / area2
+                wb = 1.0 - wa - wc
+                if wa < -1e-9 or wb < -1e-9 or wc < -1e-9:
+                    continue
+                h = wa * ay + wb * by + wc * cy
+                _insert(out, r, c, h, merge)
+
+
+@numba.njit(cache=True)
+def _insert(out, r, c, h, merge):  # pragma: no cover - compiled
+    """Insert height ``h`` into cell (r, c)'s ascending layers unless one is within ``merge``."""
+    nl = out.shape[0]
+    pos = nl
+    for i in range(nl):
+        v = out[i, r, c]
+        if v == v and abs(v - h) <= merge:  # v == v: not NaN
+            return
+        if pos == nl and (v != v or h < v):
+            pos = i
+    for i in range(nl - 1, pos, -1):
+        out[i, r, c] = out[i - 1, r, c]
+    if pos < nl:
+        out[pos, r, c] = h
 
 
 def navmesh_surface(mesh: NavMesh, cell: float) -> Surface:
@@ -246,23 +273,10 @@ def navmesh_surface(mesh: NavMesh, cell: float) -> Surface:
     lo, hi = tri[:, :, [0, 2]].min(axis=(0, 1)), tri[:, :, [0, 2]].max(axis=(0, 1))
     origin = np.floor(lo / cell) * cell - cell
     cols, rows = (np.ceil((hi - origin) / cell).astype(int) + 2).tolist()
-    parts = [_cells_in_triangle(t, origin, cell, (rows, cols)) for t in tri]
-    r = np.concatenate([q[0] for q in parts])
-    c = np.concatenate([q[1] for q in parts])
-    h = np.concatenate([q[2] for q in parts])
-    key = r * cols + c
-    order = np.lexsort((h, key))
-    key, h = key[order], h[order]
-    # One height per cell and floor: drop a height within MERGE above the previous one of its cell.
-    new = np.ones(len(key), dtype=bool)
-    new[1:] = (key[1:] != key[:-1]) | (h[1:] - h[:-1] > MERGE)
-    key, h = key[new], h[new]
-    first = np.searchsorted(key, key)
-    layer = np.arange(len(key)) - first
-    keep = layer < MAX_LAYERS
-    height = np.full((MAX_LAYERS, rows * cols), np.nan)
-    height[layer[keep], key[keep]] = np.round(h[keep], 4) + 0.0
-    nl = int(layer[keep].max()) + 1
+    height = np.full((MAX_LAYERS, rows, cols), np.nan)
+    _raster_kernel(np.ascontiguousarray(tri), float(origin[0]), float(origin[1]), cell, MERGE, height)
+    used = np.isfinite(height).any(axis=(1, 2))
+    height = np.round(height[: max(int(used.sum()), 1)], 4) + 0.0
     radius = float(mesh.settings.get("agent_radius", 0.0))
     climb = float(mesh.settings.get("agent_max_climb", MAX_CLIMB))
-    return Surface(origin, cell, height[:nl].reshape(nl, rows, cols), climb, eroded_by=radius)
+    return Surface(origin, cell, height, climb, eroded_by=radius)
