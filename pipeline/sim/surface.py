@@ -137,11 +137,13 @@ class Surface:
         pad = np.pad(h, ((0, 0), (1, 1), (1, 1)), constant_values=np.nan)
         for k, (dr, dc) in enumerate(_DIRS):
             nb = pad[:, 1 + dr : 1 + dr + rows, 1 + dc : 1 + dc + cols]  # (L', R, C)
-            diff = np.abs(h[:, None] - nb[None, :])  # (L, L', R, C)
-            diff = np.where(np.isfinite(diff) & (diff <= self.max_climb + 1e-9), diff, np.inf)
-            best = np.argmin(diff, axis=1)
-            found = np.isfinite(np.min(diff, axis=1))
-            out[k] = np.where(found, best, -1).astype(np.int8)
+            for layer in range(nl):  # pairwise per layer: (R, C) temporaries even on large scenes
+                best = np.full((rows, cols), np.inf)
+                for other in range(nl):
+                    diff = np.abs(h[layer] - nb[other])
+                    better = (diff <= self.max_climb + 1e-9) & (diff < best)  # NaN compares False
+                    best = np.where(better, diff, best)
+                    out[k, layer][better] = other
         return out
 
     @cached_property
