@@ -232,7 +232,13 @@ def _episodes(root: Path) -> tuple[list[dict], dict]:
 def test_two_storey_episodes_go_between_floors(two_storey: Path) -> None:
     eps, gt = _episodes(two_storey)
     assert eps
-    sim = _sim(next((two_storey / "scene_datasets" / "synthetic").glob("*/*.glb")))
+    glb = next((two_storey / "scene_datasets" / "synthetic").glob("*/*.glb"))
+    lines = glb.with_suffix(".house").read_text().splitlines()
+    assert [x.split()[:2] for x in lines if x.startswith("L ")] == [
+        ["L", "0"],
+        ["L", "1"],
+    ]  # habitat needs both
+    sim = _sim(glb)
     for e in eps:
         start, goal = np.array(e["start_position"]), np.array(e["goals"][0]["position"])
         assert {round(start[1], 6), round(goal[1], 6)} == {0.0, STOREY}
@@ -307,3 +313,39 @@ def test_oracle_eval_succeeds_across_floors(stair_trajectory) -> None:
     assert m["success"] == 1.0 and m["ne"] < 0.5 and m["ndtw"] > 0.99
     assert straight < m["d0"] == pytest.approx(ep.geodesic_distance)
     assert m["spl"] > 0.85
+
+
+@pytest.mark.habitat
+@pytest.mark.slow
+def test_cross_floor_geodesics_agree_with_habitat(
+    two_storey: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """habitat-sim bakes a navmesh for the two-storey house whose stair polygons join the floors; its
+    geodesics between floors match the mesh backend's, with the mesh's own surface and with that navmesh."""
+    pytest.importorskip("habitat_sim", reason="habitat-sim not installed (scripts/install.sh, or conda)")
+    import shutil
+
+    from solnav.pipeline.sim import make_simulator
+    from solnav.pipeline.sim.base import resolve_sim
+
+    monkeypatch.setenv("SOLNAV_CACHE", str(tmp_path / "cache"))
+    root = tmp_path / "demo"
+    shutil.copytree(two_storey, root)
+    glb = next((root / "scene_datasets" / "synthetic").glob("*/*.glb"))
+    cfg = resolve_sim(SimConfig(preset="r2r_ce"))
+    hab = make_simulator(dataclasses.replace(cfg, backend="habitat"))
+    hab.open_scene(glb)
+    pairs = [(np.array(e["start_position"]), np.array(e["goals"][0]["position"])) for e in _episodes(root)[0]]
+    theirs = [hab.geodesic_distance(a, b) for a, b in pairs]
+    own = make_simulator(cfg)
+    own.open_scene(glb)
+    ours = [own.geodesic_distance(a, b) for a, b in pairs]
+    shutil.copy(hab.navmesh_path, glb.with_suffix(".navmesh"))
+    hab.close()
+    with_navmesh = make_simulator(cfg)
+    with_navmesh.open_scene(glb)
+    assert with_navmesh.scene.navmesh is not None
+    baked = [with_navmesh.geodesic_distance(a, b) for a, b in pairs]
+    assert all(math.isfinite(t) for t in theirs)
+    np.testing.assert_allclose(ours, theirs, rtol=0.03)
+    np.testing.assert_allclose(baked, theirs, rtol=0.03)

@@ -182,15 +182,22 @@ def write_house(
     objects: list[HouseObject],
     bbox: tuple[np.ndarray, np.ndarray],
 ) -> None:
-    """Write an MP3D-format ``.house`` (H, L, R, C, O lines; file z-up coordinates)."""
+    """Write an MP3D-format ``.house`` (H, L, R, C, O lines; file z-up coordinates). One L line per level
+    the regions name (habitat-sim's parser indexes levels by the R lines' level, so each must exist);
+    level 0 sits at the box's floor, a level above at its lowest region centre less 1.3 m (the demo puts
+    region centres 1.3 m above their floor)."""
     lo, hi = (np.asarray(v, dtype=float) for v in bbox)
     f = "{:.6f}".format
     box = " ".join(f(v) for v in (*lo, *hi))
     out = [HOUSE_HEADER]
-    counts = f"0 0 0 0 0 {len(objects)} {len(categories)} {len(regions)} 0 1"  # images ... levels
+    levels = sorted({r.level for r in regions} | {0})
+    counts = f"0 0 0 0 0 {len(objects)} {len(categories)} {len(regions)} 0 {len(levels)}"  # images ... levels
     out.append(f"H {name} house {counts}  0 0 0 0 0  {box}  0 0 0 0 0")
     centre = (lo + hi) / 2
-    out.append(f"L 0 {len(regions)} -  {f(centre[0])} {f(centre[1])} {f(lo[2])}  {box}  0 0 0 0 0")
+    for lv in levels:
+        members = [r for r in regions if r.level == lv]
+        z = lo[2] if lv == 0 else min(r.center[2] for r in members) - 1.3
+        out.append(f"L {lv} {len(members)} -  {f(centre[0])} {f(centre[1])} {f(z)}  {box}  0 0 0 0 0")
     for r in regions:
         c = " ".join(f(v) for v in r.center)
         out.append(f"R {r.index} {r.level} 0 0 {r.label}  {c}  {box}  {f(hi[2] - lo[2])}  0 0 0 0")
