@@ -230,19 +230,15 @@ class MeshSimulator:
         grid = lv.grid(self.config.agent.radius)
         return grid if grid.free_point(float(p[0]), float(p[2])) else None
 
-    def _surface_grid(self, extra: float = 0.0) -> SurfaceGrid | None:
-        """The scene's layered surface eroded for the agent when it links floors (multi-floor scenes),
-        else None: single-floor scenes navigate on their level grids alone."""
-        surface = self._require_scene().surface(self.config.agent.height)
-        if not surface.links_floors:
-            return None
-        return surface.eroded_for(self.config.agent.radius + extra)
-
     def surface_grid(self, radius: float) -> SurfaceGrid | None:
-        """The open scene's walkable surface eroded by ``radius`` when it links floors, else None (the
-        demo plans its paths over the stairs on a wider agent's surface)."""
+        """The open scene's walkable surface eroded by ``radius`` when it links floors (multi-floor
+        scenes), else None: single-floor scenes navigate on their level grids alone. (The demo plans its
+        paths over the stairs on a wider agent's surface.)"""
         surface = self._require_scene().surface(self.config.agent.height)
         return surface.eroded_for(radius) if surface.links_floors else None
+
+    def _surface_grid(self, extra: float = 0.0) -> SurfaceGrid | None:
+        return self.surface_grid(self.config.agent.radius + extra)
 
     def navmap(self, y: float, agent_height: float | None = None) -> NavMap:
         """The open scene's navigability map at floor height ``y`` (rasterised on first use)."""
@@ -318,30 +314,27 @@ class MeshSimulator:
             return False
         p, xz, d = self._position, self._position[[0, 2]], self._forward_vector()
         level = self._on_level(p)
-        if level is not None and level.free_segment(xz, xz + d) >= 1.0:
-            self._position = self._surface_point(xz, xz + d, self._surface_grid())
-            return False
         surface = self._surface_grid()
         node = surface.locate(p, LEVEL_TOLERANCE) if surface is not None else None
-        if surface is not None and node is not None:
-            walks = surface.walk(xz, node, xz + d)[0] >= 1.0
-            if walks or level is None:
-                new, collided = self._advance(xz, d, lambda u, v: surface.walk(u, node, v)[0])
-                self._position = np.array([new[0], surface.height_after(xz, node, new), new[1]])
-                return collided
-        grid = level if level is not None else self._grid(float(p[1]))
-        new, collided = self._advance(xz, d, grid.free_segment)
+        if level is not None and level.free_segment(xz, xz + d) >= 1.0:
+            y = float(p[1])  # multi-floor scenes: the surface's height there (stepping off the stairs)
+            if surface is not None and node is not None and surface.walk(xz, node, xz + d)[0] >= 1.0:
+                y = surface.height_after(xz, node, xz + d)
+            self._position = np.array([xz[0] + d[0], y, xz[1] + d[1]])
+            return False
+        on_surface = surface is not None and node is not None
+        if on_surface and (level is None or surface.walk(xz, node, xz + d)[0] >= 1.0):
+            new, collided = self._advance(xz, d, lambda u, v: surface.walk(u, node, v)[0])
+            self._position = np.array([new[0], surface.height_after(xz, node, new), new[1]])
+            return collided
+        if level is None:
+            lv = self._require_scene().find_level(float(p[1]), self.config.agent.height)
+            if lv is None:
+                return True  # on the stairs' height but off their free surface: stuck, as off a floor
+            level = lv.grid(self.config.agent.radius)
+        new, collided = self._advance(xz, d, level.free_segment)
         self._position = np.array([new[0], p[1], new[1]])
         return collided
-
-    def _surface_point(self, xz: np.ndarray, new: np.ndarray, surface: SurfaceGrid | None) -> np.ndarray:
-        """The position after a free level step to ``new``: at the surface's height there in multi-floor
-        scenes (so stepping off the stairs lands on the floor), else at the current height."""
-        y = float(self._position[1])
-        node = surface.locate(self._position, LEVEL_TOLERANCE) if surface is not None else None
-        if surface is not None and node is not None and surface.walk(xz, node, new)[0] >= 1.0:
-            y = surface.height_after(xz, node, new)
-        return np.array([new[0], y, new[1]])
 
     def _same_level(self, a: np.ndarray, b: np.ndarray) -> NavGrid | None:
         """The level grid both points stand on, or None (different floors, or one on the stairs)."""
@@ -389,7 +382,9 @@ class MeshSimulator:
         same = self._same_level(self._position, goal) is not None
         surface = None if same else self._surface_grid(PLAN_MARGIN)
         aim = self._level_aim(xz, g) if surface is None else None
-        if aim is None and (surface is not None or (surface := self._surface_grid(PLAN_MARGIN)) is not None):
+        if aim is None and surface is None:  # no way on this floor: the stairs may still lead there
+            surface = self._surface_grid(PLAN_MARGIN)
+        if aim is None and surface is not None:
             aim = surface.next_waypoint(self._position, goal, SNAP_DISTANCE, LEVEL_TOLERANCE)
         if aim is None:
             return Action.STOP
