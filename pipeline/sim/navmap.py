@@ -1,9 +1,11 @@
 """Navigability maps and geodesic distances for the mesh backend.
 
-A :class:`NavMap` is a 2D grid over the world x-z plane at one floor height: a cell is *free* when the
-floor is there and nothing occupies the agent's body slab above it (from ``max_climb`` to the agent
-height). It is built from the scene mesh by ray casting, so the same code serves the synthetic demo and
-real MP3D stages (habitat-sim uses a Recast navmesh instead; ours is the embedded equivalent).
+A :class:`NavMap` is a 2D grid over the world x-z plane at one floor height: a cell is *free* when the floor
+is there (a surface no steeper than ``MAX_SLOPE_DEG``) and nothing occupies the agent's body slab above it
+(from ``max_climb`` to the agent height). Stairs are obstacles in it; what joins floors is the layered
+:class:`~pipeline.sim.surface.Surface`. It is built from the scene mesh by ray casting, so the same code
+serves the synthetic demo and real MP3D stages (habitat-sim uses a Recast navmesh instead; ours is the
+embedded equivalent).
 
 A :class:`NavGrid` is a map eroded by the agent radius. The free region is the union of its cells'
 squares; shortest paths in such a region bend only at convex obstacle corners, so geodesic distances
@@ -34,6 +36,8 @@ NAV_CELL = 0.05
 """Grid cell (metres)."""
 MAX_CLIMB = 0.2
 """Obstacles lower than this above the floor do not block (habitat's navmesh agent_max_climb)."""
+MAX_SLOPE_DEG = 45.0
+"""Steeper surfaces are not floor (habitat's navmesh agent_max_slope)."""
 FLOOR_TOLERANCE = 0.15
 """A downward ray hitting within this below the floor height counts as floor."""
 MAX_GRAPH_NODES = 1000
@@ -119,24 +123,29 @@ class NavMap:
         return NavGrid(self, radius)
 
 
-def _multi_hit_cells(
+def multi_hits(
     cast: CastFn, origins: np.ndarray, direction: np.ndarray, max_hits: int = 256
-) -> np.ndarray:
-    """Every hit point along parallel rays (the ray restarts just past each hit)."""
-    hits = []
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Every hit along parallel rays (the ray restarts just past each hit): (ray index (n,), hit points
+    (n, 3), hit normals (n, 3))."""
+    rays, hits, normals = [], [], []
     o = origins.copy()
     d = np.broadcast_to(direction, o.shape).copy()
     alive = np.arange(len(o))
     for _ in range(max_hits):
         if alive.size == 0:
             break
-        t, _n = cast(o[alive], d[alive])
+        t, n = cast(o[alive], d[alive])
         ok = np.isfinite(t)
         alive = alive[ok]
         p = o[alive] + d[alive] * t[ok, None]
+        rays.append(alive)
         hits.append(p)
+        normals.append(np.asarray(n, dtype=np.float64).reshape(-1, 3)[ok])
         o[alive] = p + d[alive] * 1e-4
-    return np.concatenate(hits) if hits else np.zeros((0, 3))
+    if not hits:
+        return np.zeros(0, dtype=np.int64), np.zeros((0, 3)), np.zeros((0, 3))
+    return np.concatenate(rays), np.concatenate(hits), np.concatenate(normals)
 
 
 def build_navmap(
@@ -149,10 +158,11 @@ def build_navmap(
 ) -> NavMap:
     """Rasterise a mesh's navigable floor at ``floor_y``.
 
-    Downward rays from the agent's head height find the floor (first hit near ``floor_y``) or an
-    overhanging obstacle (first hit inside the body slab). Vertical surfaces are invisible to vertical
-    rays, so horizontal rays swept along every grid row and column at ``sweeps`` heights in the slab mark
-    each cell a wall, a door leaf or a chair back passes through.
+    Downward rays from the agent's head height find the floor (first hit near ``floor_y`` on a surface
+    no steeper than ``MAX_SLOPE_DEG``) or an overhanging obstacle (first hit inside the body slab).
+    Vertical surfaces are invisible to vertical rays, so horizontal rays swept along every grid row and
+    column at ``sweeps`` heights in the slab mark each cell a wall, a door leaf or a chair back passes
+    through.
     """
     lo, hi = (np.asarray(b, dtype=np.float64) for b in bounds)
     origin = np.array([lo[0], lo[2]]) - cell
@@ -163,9 +173,13 @@ def build_navmap(
     gx, gz = np.meshgrid(xs, zs)
     top = floor_y + agent_height
     o = np.stack([gx.ravel(), np.full(gx.size, top), gz.ravel()], axis=1)
-    t, _ = cast(o, np.broadcast_to([0.0, -1.0, 0.0], o.shape).copy())
+    t, normal = cast(o, np.broadcast_to([0.0, -1.0, 0.0], o.shape).copy())
     hit_y = top - t
-    floor = (hit_y >= floor_y - FLOOR_TOLERANCE) & (hit_y <= floor_y + MAX_CLIMB)
+    normal = np.asarray(normal, dtype=np.float64).reshape(-1, 3)
+    flat = (
+        np.abs(normal[:, 1]) >= math.cos(math.radians(MAX_SLOPE_DEG)) * np.linalg.norm(normal, axis=1) - 1e-6
+    )
+    floor = (hit_y >= floor_y - FLOOR_TOLERANCE) & (hit_y <= floor_y + MAX_CLIMB) & flat
     free = floor.reshape(rows, cols)
 
     blocked = np.zeros_like(free)
@@ -174,7 +188,7 @@ def build_navmap(
         ro = np.stack([np.full(rows, origin[0] - 1.0), np.full(rows, h), zs], axis=1)
         co = np.stack([xs, np.full(cols, h), np.full(cols, origin[1] - 1.0)], axis=1)
         for orig, direction in ((ro, np.array([1.0, 0.0, 0.0])), (co, np.array([0.0, 0.0, 1.0]))):
-            p = _multi_hit_cells(cast, orig, direction)
+            _, p, _ = multi_hits(cast, orig, direction)
             c = np.floor((p[:, 0] - origin[0]) / cell).astype(np.int64)
             r = np.floor((p[:, 2] - origin[1]) / cell).astype(np.int64)
             ok = (r >= 0) & (r < rows) & (c >= 0) & (c < cols)

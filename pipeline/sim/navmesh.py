@@ -16,19 +16,24 @@ Layout (little-endian; found by reading habitat-sim 0.3.3's output against Detou
   off-mesh connections (36 bytes).
 
 Coordinates are habitat's world frame (y up). Detail triangles index the polygon's own vertices first,
-then its detail vertices, and carry the exact surface heights.
+then its detail vertices, and carry the exact surface heights. :func:`navmesh_navmap` rasterises one
+floor level of them into a :class:`~pipeline.sim.navmap.NavMap`; :func:`navmesh_surface` rasterises
+all of them, stair ramps included, into the layered surface that connects the levels.
 """
 
 from __future__ import annotations
 
+import math
 import struct
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import numba
 import numpy as np
 
 from solnav.pipeline.errors import PipelineError
-from solnav.pipeline.sim.navmap import NavMap
+from solnav.pipeline.sim.navmap import MAX_CLIMB, NavMap
+from solnav.pipeline.sim.surface import MAX_LAYERS, MERGE, Surface
 
 SET_MAGIC = 0x4D534554  # 'MSET'
 TILE_MAGIC = 0x444E4156  # 'DNAV'
@@ -206,3 +211,72 @@ def navmesh_navmap(mesh: NavMesh, floor_y: float, cell: float, tolerance: float)
     height = float(mesh.settings.get("agent_height", np.inf))
     radius = float(mesh.settings.get("agent_radius", 0.0))
     return NavMap(origin, cell, float(floor_y), height, free, eroded_by=radius)
+
+
+@numba.njit(cache=True)
+def _raster_kernel(tri, ox, oz, cell, merge, out):  # pragma: no cover - compiled
+    """Write the height of every detail triangle (T, 3, 3) at each cell centre it covers into ``out``
+    (layers, rows, cols; NaN = empty), ascending per cell; a height within ``merge`` of one already there
+    is the same surface; past the last layer the highest heights are dropped (numba: a python loop over
+    a real navmesh's tens of thousands of triangles takes seconds)."""
+    nl, rows, cols = out.shape
+    for k in range(tri.shape[0]):
+        ax, ay, az = tri[k, 0, 0], tri[k, 0, 1], tri[k, 0, 2]
+        bx, by, bz = tri[k, 1, 0], tri[k, 1, 1], tri[k, 1, 2]
+        cx, cy, cz = tri[k, 2, 0], tri[k, 2, 1], tri[k, 2, 2]
+        area2 = (bx - ax) * (cz - az) - (bz - az) * (cx - ax)
+        if abs(area2) < 1e-12:
+            continue
+        c0 = max(int(math.floor((min(ax, bx, cx) - ox) / cell)), 0)
+        c1 = min(int(math.ceil((max(ax, bx, cx) - ox) / cell)), cols - 1)
+        r0 = max(int(math.floor((min(az, bz, cz) - oz) / cell)), 0)
+        r1 = min(int(math.ceil((max(az, bz, cz) - oz) / cell)), rows - 1)
+        for r in range(r0, r1 + 1):
+            pz = oz + (r + 0.5) * cell
+            for c in range(c0, c1 + 1):
+                px = ox + (c + 0.5) * cell
+                # Barycentric weights from the edge functions (twice the signed sub-triangle areas).
+                wc = ((bx - ax) * (pz - az) - (bz - az) * (px - ax)) / area2
+                wa = ((cx - bx) * (pz - bz) - (cz - bz) * (px - bx)) / area2
+                wb = 1.0 - wa - wc
+                if wa < -1e-9 or wb < -1e-9 or wc < -1e-9:
+                    continue
+                h = wa * ay + wb * by + wc * cy
+                _insert(out, r, c, h, merge)
+
+
+@numba.njit(cache=True)
+def _insert(out, r, c, h, merge):  # pragma: no cover - compiled
+    """Insert height ``h`` into cell (r, c)'s ascending layers unless one is within ``merge``."""
+    nl = out.shape[0]
+    pos = nl
+    for i in range(nl):
+        v = out[i, r, c]
+        if v == v and abs(v - h) <= merge:  # v == v: not NaN
+            return
+        if pos == nl and (v != v or h < v):
+            pos = i
+    for i in range(nl - 1, pos, -1):
+        out[i, r, c] = out[i - 1, r, c]
+    if pos < nl:
+        out[pos, r, c] = h
+
+
+def navmesh_surface(mesh: NavMesh, cell: float) -> Surface:
+    """The navmesh's detail triangles on every floor as one layered :class:`~pipeline.sim.surface.Surface`:
+    a cell holds the surface height of each triangle over its centre (one per floor). Recast bakes
+    stairs into ramp polygons joined to both floors, so the surface links them the way habitat's
+    pathfinder does; the navmesh's own clearance is kept (``eroded_by`` = its agent radius)."""
+    tri = mesh.triangles
+    if len(tri) == 0:
+        raise PipelineError(f"{mesh.path}: the navmesh has no polygons")
+    lo, hi = tri[:, :, [0, 2]].min(axis=(0, 1)), tri[:, :, [0, 2]].max(axis=(0, 1))
+    origin = np.floor(lo / cell) * cell - cell
+    cols, rows = (np.ceil((hi - origin) / cell).astype(int) + 2).tolist()
+    height = np.full((MAX_LAYERS, rows, cols), np.nan)
+    _raster_kernel(np.ascontiguousarray(tri), float(origin[0]), float(origin[1]), cell, MERGE, height)
+    used = np.isfinite(height).any(axis=(1, 2))
+    height = np.round(height[: max(int(used.sum()), 1)], 4) + 0.0
+    radius = float(mesh.settings.get("agent_radius", 0.0))
+    climb = float(mesh.settings.get("agent_max_climb", MAX_CLIMB))
+    return Surface(origin, cell, height, climb, eroded_by=radius)
