@@ -148,6 +148,15 @@ def multi_hits(
     return np.concatenate(rays), np.concatenate(hits), np.concatenate(normals)
 
 
+def grid_layout(lo: np.ndarray, hi: np.ndarray, cell: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(origin (x, z) of cell [0, 0], cell-centre xs, cell-centre zs) of the grid over a scene's bounds,
+    one cell of margin on the low side: the floor maps and the walkable surface share these cells."""
+    origin = np.array([lo[0], lo[2]]) - cell
+    cols = int(math.ceil((hi[0] - origin[0]) / cell)) + 1
+    rows = int(math.ceil((hi[2] - origin[1]) / cell)) + 1
+    return origin, origin[0] + (np.arange(cols) + 0.5) * cell, origin[1] + (np.arange(rows) + 0.5) * cell
+
+
 def build_navmap(
     cast: CastFn,
     bounds: tuple[np.ndarray, np.ndarray],
@@ -165,11 +174,8 @@ def build_navmap(
     through.
     """
     lo, hi = (np.asarray(b, dtype=np.float64) for b in bounds)
-    origin = np.array([lo[0], lo[2]]) - cell
-    cols = int(math.ceil((hi[0] - origin[0]) / cell)) + 1
-    rows = int(math.ceil((hi[2] - origin[1]) / cell)) + 1
-    xs = origin[0] + (np.arange(cols) + 0.5) * cell
-    zs = origin[1] + (np.arange(rows) + 0.5) * cell
+    origin, xs, zs = grid_layout(lo, hi, cell)
+    rows, cols = len(zs), len(xs)
     gx, gz = np.meshgrid(xs, zs)
     top = floor_y + agent_height
     o = np.stack([gx.ravel(), np.full(gx.size, top), gz.ravel()], axis=1)

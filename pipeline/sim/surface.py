@@ -28,7 +28,7 @@ import numpy as np
 from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import connected_components, dijkstra
 
-from solnav.pipeline.sim.navmap import MAX_CLIMB, MAX_SLOPE_DEG, NAV_CELL, CastFn, multi_hits
+from solnav.pipeline.sim.navmap import MAX_CLIMB, MAX_SLOPE_DEG, NAV_CELL, CastFn, grid_layout, multi_hits
 
 MAX_LAYERS = 6
 """Walkable heights kept per cell (floors, treads, furniture tops, the floors above)."""
@@ -239,11 +239,8 @@ def build_surface(
     :func:`~pipeline.sim.navmap.build_navmap` does for one floor.
     """
     lo, hi = (np.asarray(b, dtype=np.float64) for b in bounds)
-    origin = np.array([lo[0], lo[2]]) - cell
-    cols = int(math.ceil((hi[0] - origin[0]) / cell)) + 1
-    rows = int(math.ceil((hi[2] - origin[1]) / cell)) + 1
-    xs = origin[0] + (np.arange(cols) + 0.5) * cell
-    zs = origin[1] + (np.arange(rows) + 0.5) * cell
+    origin, xs, zs = grid_layout(lo, hi, cell)
+    rows, cols = len(zs), len(xs)
     gx, gz = np.meshgrid(xs, zs)
     o = np.stack([gx.ravel(), np.full(gx.size, hi[1] + 1.0), gz.ravel()], axis=1)
     ray, pts, nrm = multi_hits(cast, o, np.array([0.0, -1.0, 0.0]))
