@@ -35,6 +35,8 @@ def read_toml(path: str | Path, what: str) -> dict[str, Any]:
         return tomllib.loads(p.read_text(encoding="utf-8"))
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
         raise PipelineError(f"{p}: invalid TOML: {exc}") from exc
+    except RecursionError:  # tomllib recurses once per nested array / inline table
+        raise PipelineError(f"{p}: invalid TOML: nested too deeply") from None
 
 
 def load_manifest(path: str | Path) -> dict[str, Any]:
@@ -55,6 +57,8 @@ def parse_override(text: str) -> tuple[list[str], Any]:
         value = tomllib.loads(f"v = {raw.strip()}")["v"]
     except tomllib.TOMLDecodeError:
         value = raw.strip()
+    except RecursionError:
+        raise PipelineError(f"--set {key.strip()}: value nested too deeply") from None
     return [k.strip() for k in key.split(".")], value
 
 
@@ -125,6 +129,8 @@ def _coerce(value: Any, tp: Any, key: str) -> Any:
     if tp is Path:
         if not isinstance(value, (str, Path)):
             raise PipelineError(f"{key}: expected a path, got {value!r}")
+        if not str(value).strip():  # Path("") is the current directory: never what was meant
+            raise PipelineError(f"{key}: expected a path, got an empty string")
         return Path(value).expanduser().absolute()
     if tp is float:
         if isinstance(value, bool) or not isinstance(value, (int, float)):
@@ -193,12 +199,17 @@ def load_stage_config(
 ) -> T:
     """Read ``[stage]`` from a manifest (path or parsed dict), apply overrides, validate into ``cls``."""
     doc = manifest if isinstance(manifest, dict) else load_manifest(manifest)
+    where = manifest if not isinstance(manifest, dict) else "manifest"
+    unknown = sorted(k for k in doc if k not in STAGES)
+    if unknown:  # a misspelled table would otherwise be ignored, and its stage run with defaults
+        raise PipelineError(f"{where}: unknown table [{unknown[0]}] (known: {', '.join(STAGES)})")
     for text in overrides or []:
         head = text.split("=", 1)[0].split(".", 1)[0].strip()
         if head != stage and head not in doc:
             raise PipelineError(f"--set {text!r}: unknown section {head!r}")
     doc = apply_overrides(doc, overrides or [])
     if stage not in doc:
-        where = manifest if not isinstance(manifest, dict) else "manifest"
         raise PipelineError(f"{where}: no [{stage}] table")
+    if not isinstance(doc[stage], dict):
+        raise PipelineError(f"{where}: {stage}: expected a [{stage}] table, got {doc[stage]!r}")
     return from_dict(cls, doc[stage], stage)

@@ -18,7 +18,6 @@ trajectory.
 
 from __future__ import annotations
 
-import json
 import re
 from collections import OrderedDict
 from collections.abc import Iterator, Sequence
@@ -29,10 +28,10 @@ from typing import Any
 import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
-import pyarrow.parquet as pq
 
 from solnav.pipeline.config import from_dict
-from solnav.pipeline.errors import PipelineError
+from solnav.pipeline.errors import PipelineError, naming
+from solnav.pipeline.jsonio import loads
 from solnav.pipeline.obs.actions import CHUNK_SIZE, NUM_ACTIONS
 from solnav.pipeline.obs.grids import Frame, Grid
 from solnav.pipeline.obs.noise import NoiseConfig, apply_noise
@@ -48,7 +47,9 @@ from solnav.pipeline.shards import (
     SAMPLES_SCHEMA,
     frames_schema,
     load_manifest_json,
+    num_rows,
     open_shard,
+    read_table,
     shard_files,
     validate_schema,
 )
@@ -76,12 +77,9 @@ def row_noise(row: dict[str, Any], where: str) -> tuple[NoiseConfig, int] | None
     text = row.get("noise")
     if text is None or text == NO_NOISE:
         return None
-    try:
-        doc = json.loads(text)
-    except json.JSONDecodeError as exc:
-        raise PipelineError(
-            f"{where}: sample {row.get('sample_id')}: field 'noise': not JSON ({exc})"
-        ) from None
+    doc = loads(text, f"{where}: sample {row.get('sample_id')}: field 'noise'")
+    if not isinstance(doc, dict):
+        raise PipelineError(f"{where}: sample {row.get('sample_id')}: field 'noise': expected a JSON object")
     cfg = from_dict(NoiseConfig, doc, f"{where}: sample {row.get('sample_id')}: noise")
     seed = row.get("noise_seed")
     if not isinstance(seed, int) or seed < 0:
@@ -91,7 +89,7 @@ def row_noise(row: dict[str, Any], where: str) -> tuple[NoiseConfig, int] | None
 
 def check_labels(path: Path) -> None:
     """Every sample has a chunk of exactly CHUNK_SIZE action ids in 0..NUM_ACTIONS-1."""
-    col = pq.read_table(path, columns=["actions"]).column("actions")
+    col = read_table(path, columns=["actions"]).column("actions")
     if col.null_count:
         raise PipelineError(f"{path}: field 'actions': {col.null_count} sample(s) without labels")
     lengths = pc.list_value_length(col)
@@ -138,7 +136,7 @@ class FrameStore:
                     f"color_{n}); these frames have resolutions {have}"
                 )
             validate_schema(pf.schema_arrow, frames_schema(self.resolutions), f)
-            keys = pq.read_table(f, columns=["frames_key"]).column("frames_key").unique().to_pylist()
+            keys = read_table(f, columns=["frames_key"]).column("frames_key").unique().to_pylist()
             for k in keys:
                 self.key_file.setdefault(k, i)
         self._lookup: dict[str, int] = {}
@@ -169,7 +167,8 @@ class FrameStore:
         # Row group by row group: pyarrow cannot read a whole multi-group file whose grids are stored as
         # list<dictionary<string>> (another writer's choice) into one table.
         for g in range(pf.metadata.num_row_groups):
-            table = pf.read_row_group(g, columns=cols)
+            with naming(path, "read"):
+                table = pf.read_row_group(g, columns=cols)
             for r, (k, s) in enumerate(
                 zip(table.column("frames_key").to_pylist(), table.column("step").to_pylist(), strict=True)
             ):
@@ -295,11 +294,13 @@ class Corpus:
         return shard_files(self.root, "frames", split)
 
     def num_samples(self, split: str) -> int:
-        return sum(pq.ParquetFile(f).metadata.num_rows for f in self.sample_files(split))
+        return sum(num_rows(f) for f in self.sample_files(split))
 
     def has_columns(self, split: str, columns: Sequence[str]) -> bool:
         """Whether every samples shard of ``split`` has ``columns`` (augment adds noise columns)."""
-        return all(all(c in pq.read_schema(f).names for c in columns) for f in self.sample_files(split))
+        return all(
+            all(c in open_shard(f).schema_arrow.names for c in columns) for f in self.sample_files(split)
+        )
 
     # --- samples ---
 
@@ -323,7 +324,9 @@ class Corpus:
         cols = list(columns) if columns else None
         pending: list[dict[str, Any]] = []
         for i in range(pf.metadata.num_row_groups):
-            for row in pf.read_row_group(i, columns=cols).to_pylist():
+            with naming(path, "read"):
+                group = pf.read_row_group(i, columns=cols).to_pylist()
+            for row in group:
                 if pending and row.get("frames_key") != pending[0].get("frames_key"):
                     yield pending
                     pending = []

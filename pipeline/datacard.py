@@ -8,9 +8,8 @@ from collections.abc import Sequence
 from pathlib import Path
 
 import pyarrow as pa
-import pyarrow.parquet as pq
 
-from solnav.pipeline.shards import MP3D_TERMS, shard_files
+from solnav.pipeline.shards import MP3D_TERMS, read_table, shard_files
 
 SOURCES = {
     "r2r": ("R2R-CE (VLN-CE)", "https://github.com/jacobkrantz/VLN-CE"),
@@ -33,7 +32,7 @@ COLUMN_NOTES = {
 def languages(out: Path) -> list[str]:
     """The samples' languages as ISO 639-1 codes for the card's ``language`` key (``en-IN`` -> ``en``),
     sorted; ``en`` if none is recorded."""
-    codes = {str(c) for p in shard_files(out, "samples") for c in pq.read_table(p, columns=["language"])[0]}
+    codes = {str(c) for p in shard_files(out, "samples") for c in read_table(p, columns=["language"])[0]}
     found = sorted({c.split("-")[0].lower() for c in codes if c and c != "None"})
     return found or ["en"]
 

@@ -7,6 +7,9 @@ into a one-line message and exit code 2 instead of a traceback.
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+from contextlib import contextmanager
+
 
 class PipelineError(ValueError):
     """Bad input: a wrong shape, an unknown id, a malformed file, an invalid config key."""
@@ -22,3 +25,28 @@ def where(file: object | None = None, record: object | None = None, field: str |
     if field is not None:
         parts.append(f"field {field!r}")
     return ": ".join(parts)
+
+
+class SetupError(PipelineError):
+    """The environment or the configuration is at fault, not one episode: a model, backend or library
+    that cannot load, a bad setting. It stops the job (exit 2) before anything is claimed and is never
+    recorded as a per-episode skip."""
+
+
+@contextmanager
+def naming(path: object, action: str = "write") -> Iterator[None]:
+    """Re-raise an I/O error that does not say which file it is about (``OSError: [Errno 28] Error
+    writing bytes to file``, pyarrow's ``Parquet magic bytes not found``) as a :class:`PipelineError`
+    naming ``path``; an ``OSError`` that names its own file passes unchanged."""
+    try:
+        yield
+    except PipelineError:
+        raise
+    except OSError as exc:
+        if exc.filename:
+            raise
+        raise PipelineError(f"{path}: cannot {action} ({exc.strerror or exc})") from None
+    except Exception as exc:
+        if type(exc).__module__.split(".", 1)[0] != "pyarrow":
+            raise
+        raise PipelineError(f"{path}: cannot {action} ({type(exc).__name__}: {exc})") from None

@@ -44,12 +44,20 @@ def configure(verbosity: int) -> None:
     log.addHandler(handler)
 
 
+class _LogFile(logging.FileHandler):
+    """The run's log file. A record it cannot write (a full disk) is dropped: logging's default prints a
+    traceback to stderr, and the write that failed the job reports the disk error itself, on one line."""
+
+    def handleError(self, record: logging.LogRecord) -> None:  # noqa: N802 (logging's name)
+        pass
+
+
 @contextmanager
 def stage_log(out: Path, stage: str) -> Iterator[logging.Logger]:
     """Append the block's records to ``out/_logs/<stage>.log``; yields the stage's logger."""
     path = Path(out) / LOG_DIR / f"{stage}.log"
     path.parent.mkdir(parents=True, exist_ok=True)
-    handler = logging.FileHandler(path, encoding="utf-8")
+    handler = _LogFile(path, encoding="utf-8")
     handler.setFormatter(logging.Formatter(_FORMAT))
     handler.setLevel(logging.DEBUG)
     log.addHandler(handler)

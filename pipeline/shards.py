@@ -9,6 +9,7 @@ Convert writes through this module; augment and eval reuse it.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import os
@@ -20,7 +21,8 @@ from typing import Any
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from solnav.pipeline.errors import PipelineError
+from solnav.pipeline.errors import PipelineError, naming
+from solnav.pipeline.jsonio import read_json
 
 SCHEMA_VERSION = 1
 STATE_DIR = "_state"
@@ -128,19 +130,22 @@ def _publish(tmp: Path, path: Path) -> None:
 
 def write_json_atomic(path: Path, obj: Any) -> None:
     """Write JSON (sorted keys, stable formatting) to ``path`` via a temporary name."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = _tmp_path(path)
-    tmp.write_text(json.dumps(obj, indent=2, sort_keys=True, default=str) + "\n", encoding="utf-8")
-    _publish(tmp, path)
+    write_text_atomic(path, json.dumps(obj, indent=2, sort_keys=True, default=str) + "\n")
 
 
 def write_text_atomic(path: Path, text: str) -> None:
+    """Write ``text`` to ``path`` via a temporary name; a failed write (a full disk) names ``path`` and
+    leaves no temporary behind."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     tmp = _tmp_path(path)
-    tmp.write_text(text, encoding="utf-8")
-    _publish(tmp, path)
+    with naming(path):
+        path.parent.mkdir(parents=True, exist_ok=True)
+        try:
+            tmp.write_text(text, encoding="utf-8")
+            _publish(tmp, path)
+        except BaseException:
+            tmp.unlink(missing_ok=True)
+            raise
 
 
 @dataclass(frozen=True)
@@ -192,17 +197,18 @@ class ShardWriter:
         self.row_groups = 0
         self._pending: list[pa.Table] = []
         self._pending_rows = 0
-        self._writer = pq.ParquetWriter(
-            self.tmp,
-            schema,
-            compression="zstd",
-            compression_level=options.compression_level,
-            use_dictionary=_dictionary_columns(schema),
-            use_byte_stream_split=_float_columns(schema),
-            data_page_size=options.data_page_size,
-            write_statistics=False,
-            store_schema=True,
-        )
+        with naming(self.path):
+            self._writer = pq.ParquetWriter(
+                self.tmp,
+                schema,
+                compression="zstd",
+                compression_level=options.compression_level,
+                use_dictionary=_dictionary_columns(schema),
+                use_byte_stream_split=_float_columns(schema),
+                data_page_size=options.data_page_size,
+                write_statistics=False,
+                store_schema=True,
+            )
 
     def write(self, table: pa.Table) -> None:
         table = validate_schema(table, self.schema, self.rel, cast=True)
@@ -217,21 +223,25 @@ class ShardWriter:
     def _flush(self) -> None:
         if self._pending:
             table = pa.concat_tables(self._pending)
-            self._writer.write_table(table, row_group_size=table.num_rows)
+            with naming(self.path):
+                self._writer.write_table(table, row_group_size=table.num_rows)
             self.row_groups += 1
         self._pending, self._pending_rows = [], 0
 
     def close(self) -> ShardInfo:
         """Finish the file, fsync it and move it to its final name."""
         self._flush()
-        self._writer.close()
-        size = self.tmp.stat().st_size
-        digest = sha256_file(self.tmp)
-        _publish(self.tmp, self.path)
+        with naming(self.path):
+            self._writer.close()
+            size = self.tmp.stat().st_size
+            digest = sha256_file(self.tmp)
+            _publish(self.tmp, self.path)
         return ShardInfo(self.rel, self.rows, size, digest, self.row_groups)
 
     def abort(self) -> None:
-        self._writer.close()
+        """Drop the temporary file; the error that stopped the shard is the one reported."""
+        with contextlib.suppress(OSError, pa.ArrowException):  # the disk that failed the write fails it too
+            self._writer.close()
         self.tmp.unlink(missing_ok=True)
 
 
@@ -304,10 +314,20 @@ def open_shard(path: Path, expected: pa.Schema | None = None) -> pq.ParquetFile:
 
 
 def read_table(
-    path: Path, expected: pa.Schema | None = None, columns: Sequence[str] | None = None
+    path: Path, expected: pa.Schema | None = None, columns: Sequence[str] | None = None, **options: Any
 ) -> pa.Table:
-    """Read a shard, validating its schema at the door."""
-    return open_shard(path, expected).read(columns=list(columns) if columns else None)
+    """Read a shard (``options``: ``pq.read_table``'s, e.g. ``filters``), validating its schema at the
+    door and naming the file if it is not a readable Parquet file."""
+    pf = open_shard(path, expected)
+    with naming(path, "read"):
+        if options:
+            return pq.read_table(path, columns=list(columns) if columns else None, **options)
+        return pf.read(columns=list(columns) if columns else None)
+
+
+def num_rows(path: Path) -> int:
+    """Rows of a shard, from its footer."""
+    return open_shard(path).metadata.num_rows
 
 
 def shard_files(out_dir: Path, kind: str, split: str | None = None) -> list[Path]:
@@ -339,16 +359,19 @@ def load_valid_record(
     if not p.is_file():
         return None
     try:
-        rec = json.loads(p.read_text(encoding="utf-8"))
-    except (OSError, json.JSONDecodeError):
+        rec = read_json(p)
+    except (OSError, PipelineError):  # a damaged record is no record: the shard is redone
         return None
-    if rec.get("config_hash") != config_hash:
+    if not isinstance(rec, dict) or rec.get("config_hash") != config_hash:
         return None
-    for f in rec.get("files", []):
-        fp = Path(out_dir) / f["path"]
-        if not fp.is_file() or fp.stat().st_size != f["bytes"]:
+    files = rec.get("files", [])
+    if not isinstance(files, list) or not all(isinstance(f, dict) for f in files):
+        return None
+    for f in files:
+        fp = Path(out_dir) / str(f.get("path"))
+        if not fp.is_file() or fp.stat().st_size != f.get("bytes"):
             return None
-        if verify_hash and sha256_file(fp) != f["sha256"]:
+        if verify_hash and sha256_file(fp) != f.get("sha256"):
             return None
     return rec
 
@@ -380,18 +403,16 @@ def claim_out_dir(
     ``roots`` name the input roots); the ``{absolute path: sha256}`` map the refusal names a file from is
     kept in ``_state/inputs.json``."""
     from solnav.pipeline.hashing import first_change
+    from solnav.pipeline.outdir import read_claim
     from solnav.pipeline.portable import public
 
     out_dir = Path(out_dir)
     p = out_dir / "config.json"
     if p.is_file():
-        try:
-            prev = json.loads(p.read_text(encoding="utf-8"))
-        except json.JSONDecodeError:
-            raise PipelineError(f"{p}: unreadable; remove the output dir to start over") from None
-        if prev.get("config_hash") != config_hash or prev.get("stage") != stage:
+        prev = read_claim(p)
+        if prev["config_hash"] != config_hash or prev["stage"] != stage:
             raise PipelineError(
-                f"{out_dir}: holds a {prev.get('stage')} run with config hash {prev.get('config_hash')}, "
+                f"{out_dir}: holds a {prev['stage']} run with config hash {prev['config_hash']}, "
                 f"this config hashes to {config_hash}; use another out dir or remove it (outputs never mix)"
             )
         if prev.get("inputs_sha256") != inputs_hash:
@@ -420,8 +441,8 @@ def _local_inputs(out_dir: Path, prev: dict[str, Any]) -> dict[str, str] | None:
     written before it existed keep it in ``config.json``)."""
     local = out_dir / STATE_DIR / INPUTS_FILE
     try:
-        doc = json.loads(local.read_text(encoding="utf-8")) if local.is_file() else prev.get("inputs")
-    except (OSError, json.JSONDecodeError):
+        doc = read_json(local) if local.is_file() else prev.get("inputs")
+    except (OSError, PipelineError):
         doc = prev.get("inputs")
     return doc if isinstance(doc, dict) else None
 
@@ -439,10 +460,10 @@ def load_manifest_json(out_dir: Path) -> dict[str, Any]:
     p = Path(out_dir) / "manifest.json"
     if not p.is_file():
         raise PipelineError(f"{out_dir}: no manifest.json (not a finished pipeline output)")
-    try:
-        return json.loads(p.read_text(encoding="utf-8"))
-    except json.JSONDecodeError as exc:
-        raise PipelineError(f"{p}: malformed JSON ({exc})") from None
+    doc = read_json(p)
+    if not isinstance(doc, dict):
+        raise PipelineError(f"{p}: expected a JSON object")
+    return doc
 
 
 MP3D_TERMS = "https://kaldir.vc.in.tum.de/matterport/MP_TOS.pdf"
@@ -546,7 +567,7 @@ def shard_schemas(out_dir: Path, shards: Sequence[dict[str, Any]]) -> dict[str, 
     for s in sorted(shards, key=lambda s: s["path"]):
         name = s["path"].split("/", 1)[0]
         if name not in found:
-            found[name] = pq.read_schema(Path(out_dir) / s["path"])
+            found[name] = open_shard(Path(out_dir) / s["path"]).schema_arrow
     return found
 
 
@@ -558,6 +579,7 @@ def read_rows(
     for chunked array outputs"), which is how other writers may store grid labels."""
     pf = open_shard(path, expected)
     rows: list[dict[str, Any]] = []
-    for i in range(pf.metadata.num_row_groups):
-        rows += pf.read_row_group(i, columns=list(columns) if columns else None).to_pylist()
+    with naming(path, "read"):
+        for i in range(pf.metadata.num_row_groups):
+            rows += pf.read_row_group(i, columns=list(columns) if columns else None).to_pylist()
     return rows

@@ -5,7 +5,10 @@ of work are, how one is done and what to write when all are done. :meth:`BatchSt
 in this order, the same for every stage:
 
 1. ``plan()``: the units (deterministic from inputs + config, so names never change on resume);
-2. options checked (executor, jobs) before anything is written;
+2. options checked (executor, jobs), then ``validate()``: everything the units will load (tables,
+   models, backends, libraries) is loaded once here, so a fault of the environment or the configuration
+   stops the job before anything is written instead of failing (or being skipped) unit by unit; then
+   the out dir is checked to be this project's (:mod:`solnav.pipeline.outdir`), read only;
 3. the out dir is locked for the run (:mod:`solnav.pipeline.lock`: a second run stops, or waits with
    ``--wait``), claimed for this config (``config.json``; another config is refused) and temporaries a
    killed run left are removed, under the lock;
@@ -32,6 +35,7 @@ from solnav.pipeline.errors import PipelineError
 from solnav.pipeline.executors import TaskFn, run_tasks
 from solnav.pipeline.lock import out_dir_lock
 from solnav.pipeline.logs import stage_log
+from solnav.pipeline.outdir import check_out_dir
 from solnav.pipeline.report import RateProgress
 from solnav.pipeline.shards import claim_out_dir, load_valid_record, remove_temporaries
 
@@ -113,6 +117,10 @@ class BatchStage:
         """Pending units -> tasks for the executor (default: the units themselves)."""
         return list(todo)
 
+    def validate(self) -> None:
+        """Load and check what the units use (tables, models, backends); raise ``SetupError`` /
+        ``PipelineError``. Runs before the out dir is touched."""
+
     def is_done(self, unit: Any) -> bool:
         return load_valid_record(self.out, unit.unit_id, self.job_hash) is not None
 
@@ -143,6 +151,8 @@ class BatchStage:
         self.progress = progress
         check_options(executor, jobs)
         plan = list(self.plan())
+        self.validate()
+        check_out_dir(self.out, self.name)
         with out_dir_lock(self.out, wait=wait) if self.locks_out else nullcontext():
             summary = self._run_locked(plan, executor, jobs, address)
         return {**summary, "seconds": round(time.perf_counter() - t0, 3)}
