@@ -9,8 +9,8 @@ asked for) skip that episode with a reason, so the manifest accounts for every i
 from __future__ import annotations
 
 import gzip
-import json
 import math
+import os
 import zlib
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -18,8 +18,10 @@ from pathlib import Path
 from typing import Any, Literal
 
 from solnav.pipeline.errors import PipelineError, where
+from solnav.pipeline.jsonio import loads
 from solnav.pipeline.obs.actions import habitat_to_solnav
 from solnav.pipeline.sim.base import yaw_from_quaternion
+from solnav.pipeline.sim.replay import location_problem
 
 DatasetKind = Literal["r2r", "rxr"]
 Vec3 = tuple[float, float, float]
@@ -84,20 +86,15 @@ def load_json_gz(path: Path) -> Any:
     """Read a gzip'd (or plain ``.json``) file; a truncated or corrupt file raises naming the file."""
     try:
         if path.suffix == ".gz":
-            with gzip.open(path, "rt", encoding="utf-8") as fh:
-                return json.load(fh)
-        with path.open("r", encoding="utf-8") as fh:
-            return json.load(fh)
+            with gzip.open(path, "rb") as fh:
+                data = fh.read()
+        else:
+            data = path.read_bytes()
     except FileNotFoundError:
         raise PipelineError(f"{path}: file not found") from None
     except (EOFError, gzip.BadGzipFile, zlib.error) as exc:
         raise PipelineError(f"{path}: corrupt or truncated gzip file ({exc})") from None
-    except json.JSONDecodeError as exc:
-        raise PipelineError(
-            f"{path}: malformed JSON at line {exc.lineno} column {exc.colno}: {exc.msg}"
-        ) from None
-    except UnicodeDecodeError as exc:
-        raise PipelineError(f"{path}: not UTF-8 text ({exc})") from None
+    return loads(data, path)
 
 
 def episode_files(
@@ -165,7 +162,32 @@ def _require(rec: dict[str, Any], key: str) -> Any:
 def _id(value: Any, name: str) -> str:
     if isinstance(value, bool) or not isinstance(value, (int, str)) or str(value) == "":
         raise _EpisodeProblem("bad_field", name, f"expected an int or str id, got {value!r}")
-    return str(value)
+    return utf8(str(value), name)
+
+
+def text_problem(text: str) -> str | None:
+    """Why ``text`` cannot be written as UTF-8 (a lone surrogate, which JSON's ``\\ud800`` escapes can
+    produce), else None."""
+    try:
+        text.encode("utf-8")
+    except UnicodeEncodeError as exc:
+        return f"not valid text: {exc.reason} at position {exc.start} ({text[exc.start]!r})"
+    return None
+
+
+def utf8(text: str, name: str) -> str:
+    """``text`` if it can be written (Parquet stores UTF-8), else the episode is skipped (``bad_text``)."""
+    problem = text_problem(text)
+    if problem is not None:
+        raise _EpisodeProblem("bad_text", name, problem)
+    return text
+
+
+def inside(path: Path, root: Path) -> bool:
+    """Whether ``path`` lies under ``root`` once ``..`` and absolute components are applied. Lexical on
+    purpose: a symlink inside the root (``data/scene_datasets/mp3d`` on another disk) is the root's."""
+    top = os.path.normpath(os.path.abspath(root))
+    return os.path.normpath(os.path.abspath(path)).startswith(top.rstrip(os.sep) + os.sep)
 
 
 class _SceneResolver:
@@ -179,6 +201,10 @@ class _SceneResolver:
         if scene_id not in self._cache:
             rel = scene_id[len(SCENE_PREFIX) :] if scene_id.startswith(SCENE_PREFIX) else scene_id
             p = self.root / rel
+            if not inside(p, self.root):
+                raise _EpisodeProblem(
+                    "scene_outside_root", "scene_id", f"scene {scene_id!r} resolves outside {self.root}"
+                )
             self._cache[scene_id] = p if p.is_file() else None
         p = self._cache[scene_id]
         if p is None:
@@ -198,6 +224,7 @@ def _parse_episode(
     source: str,
     scenes: _SceneResolver,
     need_actions: bool,
+    forward_m: float | None = None,
 ) -> Episode:
     eid = _id(rec.get("episode_id"), "episode_id")
     tid = _id(rec["trajectory_id"], "trajectory_id") if rec.get("trajectory_id") is not None else eid
@@ -230,9 +257,11 @@ def _parse_episode(
         raise _EpisodeProblem("missing_field", "instruction.instruction_text", f"expected text, got {text!r}")
     if not text.strip():  # whitespace around the text is kept: R2R-CE's and the authors' prompts have it
         raise _EpisodeProblem("empty_instruction", "instruction.instruction_text", "empty instruction")
-    language = str(instr.get("language") or "en-US")
+    utf8(text, "instruction.instruction_text")
+    language = utf8(str(instr.get("language") or "en-US"), "instruction.language")
     iid = str(instr["instruction_id"]) if instr.get("instruction_id") is not None else eid
-    scene_path = scenes(scene_id)
+    utf8(iid, "instruction.instruction_id")
+    scene_path = scenes(utf8(scene_id, "scene_id"))
 
     actions = locations = None
     if gt is not None:
@@ -251,6 +280,10 @@ def _parse_episode(
                 raise _EpisodeProblem("action_out_of_range", "actions", str(exc)) from None
         if entry.get("locations") is not None:
             locations = _path(entry["locations"], "locations")
+        if forward_m and actions is not None and locations:
+            problem = location_problem(start, locations, actions, forward_m)
+            if problem is not None:
+                raise _EpisodeProblem("bad_locations", "locations", problem)
     elif need_actions:
         raise _EpisodeProblem("missing_gt", None, "no gt file, and actions = 'gt' needs one")
 
@@ -301,11 +334,14 @@ def read_split(
     languages: Sequence[str] | None = None,
     need_actions: bool = True,
     require_gt: bool = True,
+    forward_m: float | None = None,
 ) -> SplitEpisodes:
     """Read one split's episodes (+ gt), skipping unusable episodes with a reason.
 
     ``need_actions``: the gt actions are replayed (``actions = "gt"``), so each must be a valid id.
     ``require_gt``: a missing gt file is an error; otherwise episodes carry no gt (drift is not measured).
+    ``forward_m``: the gt's forward step; gt ``locations`` that the gt actions cannot have walked
+    (:func:`~solnav.pipeline.sim.replay.location_problem`) skip the episode (``bad_locations``).
     """
     out = SplitEpisodes()
     scenes = _SceneResolver(scenes_root)
@@ -341,6 +377,7 @@ def read_split(
                     source=ep_file.name,
                     scenes=scenes,
                     need_actions=need_actions,
+                    forward_m=forward_m,
                 )
             except _EpisodeProblem as exc:
                 detail = f"{where(ep_file.name, eid, exc.field_name)}: {exc}"

@@ -23,6 +23,7 @@ layouts (what the tests and the demo export use); it writes no statistics.
 
 from __future__ import annotations
 
+import importlib
 import json
 import os
 from collections.abc import Iterator, Mapping, Sequence
@@ -35,7 +36,8 @@ import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
-from solnav.pipeline.errors import PipelineError
+from solnav.pipeline.errors import PipelineError, SetupError
+from solnav.pipeline.jsonio import loads, read_json
 
 VERSIONS = ("v2.1", "v3.0")
 INFO_PATH = "meta/info.json"
@@ -60,7 +62,8 @@ class EpisodeRef:
     """One episode of a dataset: its rows' file, its tasks and its video segments."""
 
     index: int
-    length: int
+    length: int | None
+    """Frames the metadata records (``length``), None where it records none."""
     tasks: tuple[str, ...]
     data_file: Path
     videos: dict[str, VideoRef] = field(default_factory=dict)
@@ -83,29 +86,30 @@ class Dataset:
 
 
 def _json(path: Path) -> Any:
-    try:
-        return json.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise PipelineError(f"{path}: file not found") from None
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise PipelineError(f"{path}: malformed JSON ({exc})") from None
+    return read_json(path)
 
 
 def _jsonl(path: Path) -> list[dict[str, Any]]:
     if not path.is_file():
         raise PipelineError(f"{path}: file not found")
     rows = []
-    for i, line in enumerate(path.read_text(encoding="utf-8").splitlines()):
+    for i, line in enumerate(path.read_bytes().splitlines()):
         if not line.strip():
             continue
-        try:
-            row = json.loads(line)
-        except json.JSONDecodeError as exc:
-            raise PipelineError(f"{path}: line {i + 1}: malformed JSON ({exc.msg})") from None
+        row = loads(line, f"{path}: line {i + 1}")
         if not isinstance(row, dict):
             raise PipelineError(f"{path}: line {i + 1}: expected a JSON object")
         rows.append(row)
     return rows
+
+
+def _count(value: Any, where: str, required: bool = False) -> int | None:
+    """A metadata count or index (``episode_index``, ``length``): an integer >= 0; None if absent."""
+    if value is None and not required:
+        return None
+    if isinstance(value, bool) or not isinstance(value, int) or value < 0:
+        raise PipelineError(f"{where}: expected an integer >= 0, got {value!r}")
+    return value
 
 
 def _parquet(path: Path, columns: Sequence[str] | None = None) -> pa.Table:
@@ -152,7 +156,16 @@ def _info(root: Path) -> dict[str, Any]:
 
 
 def _v21_tasks(root: Path) -> dict[int, str]:
-    return {int(r["task_index"]): str(r["task"]) for r in _jsonl(root / "meta" / "tasks.jsonl")}
+    path = root / "meta" / "tasks.jsonl"
+    out: dict[int, str] = {}
+    for i, row in enumerate(_jsonl(path)):
+        index = _count(row.get("task_index"), f"{path}: line {i + 1}: field 'task_index'", required=True)
+        if not isinstance(row.get("task"), str):
+            raise PipelineError(
+                f"{path}: line {i + 1}: field 'task': expected a string, got {row.get('task')!r}"
+            )
+        out[int(index or 0)] = row["task"]
+    return out
 
 
 def _v30_tasks(root: Path) -> dict[int, str]:
@@ -175,13 +188,25 @@ def _v21_episodes(root: Path, info: Mapping[str, Any]) -> list[EpisodeRef]:
     data_t = info.get("data_path") or V21_DATA_PATH
     video_t = info.get("video_path") or V21_VIDEO_PATH
     out = []
-    for row in _jsonl(root / "meta" / "episodes.jsonl"):
-        ep = int(row["episode_index"])
+    path = root / "meta" / "episodes.jsonl"
+    for i, row in enumerate(_jsonl(path)):
+        where = f"{path}: line {i + 1}: field"
+        ep = _count(row.get("episode_index"), f"{where} 'episode_index'", required=True)
+        assert ep is not None
         fmt = {"episode_chunk": ep // chunks, "episode_index": ep}
         videos = {k: VideoRef(root / video_t.format(video_key=k, **fmt)) for k in _video_keys(info)}
-        tasks = tuple(str(t) for t in row.get("tasks") or ())
-        out.append(EpisodeRef(ep, int(row.get("length", 0)), tasks, root / data_t.format(**fmt), videos))
+        tasks = tuple(str(t) for t in _tasks(row.get("tasks"), f"{where} 'tasks'"))
+        length = _count(row.get("length"), f"{where} 'length'")
+        out.append(EpisodeRef(ep, length, tasks, root / data_t.format(**fmt), videos))
     return out
+
+
+def _tasks(value: Any, where: str) -> list[Any]:
+    if value is None:
+        return []
+    if not isinstance(value, list):
+        raise PipelineError(f"{where}: expected a list of task strings, got {value!r}")
+    return value
 
 
 def _v30_episodes(root: Path, info: Mapping[str, Any]) -> list[EpisodeRef]:
@@ -216,7 +241,8 @@ def _v30_episodes(root: Path, info: Mapping[str, Any]) -> list[EpisodeRef]:
                     f"{path}: episode row {row.get('episode_index')!r}: field {exc}"
                 ) from None
             tasks = tuple(str(t) for t in row.get("tasks") or ())
-            out.append(EpisodeRef(ep, int(row.get("length") or 0), tasks, root / data, videos))
+            length = _count(row.get("length"), f"{path}: episode {ep}: field 'length'")
+            out.append(EpisodeRef(ep, length, tasks, root / data, videos))
     return out
 
 
@@ -271,9 +297,33 @@ def array_column(col: pa.ChunkedArray, shape: Sequence[int]) -> np.ndarray:
         ) from None
 
 
+def _import(module: str, what: str) -> Any:
+    """A decoding library, or a :class:`SetupError` (the environment's fault, never an episode's)."""
+    try:
+        return importlib.import_module(module)
+    except ImportError as exc:
+        raise SetupError(f"lerobot: {what} needs {module}, which does not import here ({exc})") from None
+
+
+def check_decoders(kinds: set[str], decoder: Decoder) -> None:
+    """Refuse up front a decoder the frames need but this environment lacks: ``image`` features need
+    OpenCV; ``video`` features OpenCV (``opencv``), PyAV (``pyav``) or either (``auto``)."""
+    if "image" in kinds:
+        _import("cv2", "decoding image features")
+    if "video" not in kinds:
+        return
+    if decoder == "auto":
+        try:
+            _import("cv2", "decoding video")
+        except SetupError:
+            _import("av", "decoding video (lerobot.decoder 'auto': OpenCV or PyAV)")
+    else:
+        _import("cv2" if decoder == "opencv" else "av", f"lerobot.decoder {decoder!r}")
+
+
 def decode_image(data: bytes) -> np.ndarray:
     """PNG / JPEG / TIFF bytes as an array (RGB for colour, the stored depth for 8/16-bit grey)."""
-    import cv2
+    cv2 = _import("cv2", "decoding image features")
 
     img = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_UNCHANGED)
     if img is None:
@@ -303,7 +353,7 @@ def image_column(ds: Dataset, col: pa.ChunkedArray) -> Iterator[np.ndarray]:
 
 def _opencv_frames(path: Path, start: int) -> Iterator[np.ndarray] | None:
     """Frames from ``start`` on through OpenCV, or None when OpenCV cannot open or read the file."""
-    import cv2
+    cv2 = _import("cv2", "decoding video")
 
     cap = cv2.VideoCapture(str(path))
     for _ in range(start if cap.isOpened() else 0):
@@ -326,7 +376,7 @@ def _opencv_frames(path: Path, start: int) -> Iterator[np.ndarray] | None:
 
 
 def _pyav_frames(path: Path, start: int) -> Iterator[np.ndarray]:
-    import av
+    av = _import("av", "decoding video")
 
     with av.open(str(path)) as container:
         for i, frame in enumerate(container.decode(video=0)):

@@ -11,7 +11,6 @@ returns: actions, grids per frame, poses (recorded, else zeros) and timings.
 
 from __future__ import annotations
 
-import json
 import math
 import time
 from collections.abc import Iterator, Sequence
@@ -23,8 +22,9 @@ import numpy as np
 import pyarrow as pa
 
 from solnav.pipeline import lerobot
-from solnav.pipeline.episodes import Episode, Skipped, SplitEpisodes
-from solnav.pipeline.errors import PipelineError
+from solnav.pipeline.episodes import Episode, Skipped, SplitEpisodes, text_problem
+from solnav.pipeline.errors import PipelineError, SetupError
+from solnav.pipeline.jsonio import loads
 from solnav.pipeline.obs.actions import ACTION_NAMES, Action
 from solnav.pipeline.obs.segment import SegmentConfig, model_source
 from solnav.pipeline.obs.semantics import MPCAT40
@@ -116,15 +116,26 @@ def split_dir(top: Path, split: str, splits: Sequence[str]) -> Path:
 
 def instructions(task: str, cfg: LeRobotConfig) -> list[str]:
     """The instruction(s) of a task string: a JSON object's ``instruction_field`` or the text itself,
-    split on ``instruction_sep``."""
+    split on ``instruction_sep``. A task that opens as a JSON object is one: if it does not parse, or
+    has no text under ``instruction_field``, the episode is skipped (``bad_task``), never trained on as
+    raw JSON; text that cannot be written as UTF-8 is skipped too (``bad_text``)."""
     text = task
     if task.lstrip().startswith("{"):
         try:
-            doc = json.loads(task)
-        except json.JSONDecodeError:
-            doc = None
-        if isinstance(doc, dict) and isinstance(doc.get(cfg.instruction_field), str):
-            text = doc[cfg.instruction_field]
+            doc = loads(task, "task")
+        except PipelineError as exc:
+            raise EpisodeProblem("bad_task", f"task string is not valid JSON: {exc}") from None
+        value = doc.get(cfg.instruction_field) if isinstance(doc, dict) else None
+        if not isinstance(value, str):
+            raise EpisodeProblem(
+                "bad_task",
+                f"task string is a JSON object without a text field {cfg.instruction_field!r} "
+                "(lerobot.instruction_field)",
+            )
+        text = value
+    problem = text_problem(text)
+    if problem is not None:
+        raise EpisodeProblem("bad_text", f"task string: {problem}")
     parts = text.split(cfg.instruction_sep) if cfg.instruction_sep else [text]
     return [p.strip() for p in parts if p.strip()]
 
@@ -194,6 +205,26 @@ def _episode_actions(table: pa.Table, cfg: LeRobotConfig, space: ActionSpaceConf
     return map_actions(raw, cfg)
 
 
+def _rows(ds: lerobot.Dataset, ep: lerobot.EpisodeRef, cfg: LeRobotConfig) -> pa.Table:
+    """The episode's rows: a missing or unreadable data file, no rows, or a row count other than the
+    episode's recorded ``length`` skip the episode."""
+    if not ep.data_file.is_file():
+        raise EpisodeProblem("missing_file", f"{ep.data_file}: data file not found")
+    try:
+        table = lerobot.episode_rows(ds, ep, _columns(cfg))
+    except PipelineError as exc:  # a truncated or corrupt data file: its episodes, not the job
+        raise EpisodeProblem("bad_file", str(exc)) from None
+    if table.num_rows == 0:
+        raise EpisodeProblem("empty_episode", f"{ep.data_file}: episode {ep.index} has no rows")
+    if ep.length is not None and table.num_rows != ep.length:
+        raise EpisodeProblem(
+            "length_mismatch",
+            f"{ep.data_file}: episode {ep.index} has {table.num_rows} rows, its metadata says length "
+            f"{ep.length}",
+        )
+    return table
+
+
 def _episodes_of(
     ds: lerobot.Dataset,
     ep: lerobot.EpisodeRef,
@@ -202,11 +233,7 @@ def _episodes_of(
     cfg: LeRobotConfig,
     space: ActionSpaceConfig,
 ) -> list[Episode]:
-    if not ep.data_file.is_file():
-        raise EpisodeProblem("missing_file", f"{ep.data_file}: data file not found")
-    table = lerobot.episode_rows(ds, ep, _columns(cfg))
-    if table.num_rows == 0:
-        raise EpisodeProblem("empty_episode", f"{ep.data_file}: episode {ep.index} has no rows")
+    table = _rows(ds, ep, cfg)
     task_index = int(table.column("task_index")[0].as_py())
     task = ds.tasks.get(task_index, ep.tasks[0] if ep.tasks else "")
     texts = instructions(task, cfg)
@@ -317,6 +344,20 @@ def _pixels(
     return zip(rgb, depth, sem)
 
 
+def check_playback(cfg: LeRobotConfig, roots: Sequence[Path]) -> None:
+    """What playback loads, loaded once before a job writes anything: the segmentation model (semantics
+    from a model) and the decoders the datasets' image and video features need (``roots``: the
+    datasets the episodes come from). Raises :class:`SetupError`."""
+    from solnav.pipeline.obs.segment import cached_segmenter
+
+    kinds = {
+        _dataset(r).dtype(k) for r in dict.fromkeys(roots) for k in (cfg.rgb, cfg.depth, cfg.semantic) if k
+    }
+    lerobot.check_decoders({k for k in kinds if k}, cfg.decoder)
+    if not cfg.semantic:
+        cached_segmenter(cfg.segment)
+
+
 def play_back(
     traj: Any,
     cfg: LeRobotConfig,
@@ -371,6 +412,8 @@ def play_back(
             flush()
     except EpisodeProblem as exc:
         raise EpisodeProblem(exc.reason, _relative(str(exc), ds.root)) from None
+    except SetupError:  # a decoder or model that cannot run: the job's fault, never this episode's
+        raise
     except PipelineError as exc:
         raise EpisodeProblem("bad_frame", _relative(str(exc), ds.root)) from None
     if len(frames) != len(actions):

@@ -34,7 +34,6 @@ from typing import Any
 
 import pyarrow as pa
 import pyarrow.compute as pc
-import pyarrow.parquet as pq
 
 from solnav.pipeline.config import to_dict
 from solnav.pipeline.corpus import Corpus, FrameStore, check_labels, shard_split
@@ -55,7 +54,9 @@ from solnav.pipeline.shards import (
     frames_schema,
     load_manifest_json,
     load_valid_record,
+    num_rows,
     open_shard,
+    read_table,
     sha256_file,
     shard_files,
     shard_schemas,
@@ -171,10 +172,7 @@ class InputShard:
 
 
 def _input_shards(root: Path, kind: str) -> list[InputShard]:
-    return [
-        InputShard(p, kind, shard_split(p), pq.ParquetFile(p).metadata.num_rows)
-        for p in shard_files(root, kind)
-    ]
+    return [InputShard(p, kind, shard_split(p), num_rows(p)) for p in shard_files(root, kind)]
 
 
 def resolve_prompt_config(cfg: AugmentConfig, corpus: Corpus, style: str | None) -> PromptConfig:
@@ -402,7 +400,7 @@ def _copy_shard(shard: InputShard, out: Path, chash: str) -> None:
     except OSError:
         shutil.copyfile(shard.path, tmp)
     os.replace(tmp, dest)
-    meta = pq.ParquetFile(dest).metadata
+    meta = open_shard(dest).metadata
     info = ShardInfo(shard.rel, meta.num_rows, dest.stat().st_size, sha256_file(dest), meta.num_row_groups)
     write_record(out, shard.shard_id, chash, [info], {"split": shard.split, "copied_from": str(shard.path)})
 
@@ -414,7 +412,7 @@ def _instructions(shards: Sequence[InputShard]) -> list[tuple[str, str]]:
     """(instruction, language) of every row of ``shards``, de-duplicated, in first-seen order."""
     seen: dict[str, str] = {}
     for s in shards:
-        t = pq.read_table(s.path, columns=["instruction", "language"])
+        t = read_table(s.path, columns=["instruction", "language"])
         instr = t.column("instruction").to_pylist()
         lang = pc.cast(t.column("language"), pa.string()).to_pylist()
         for i, lg in zip(instr, lang, strict=True):
@@ -451,7 +449,7 @@ class AugmentStage(BatchStage):
         self.written_splits = [s for s in found if s in cfg.splits or cfg.copy_other_splits]
         self.samples = [s for s in samples if s.split in self.written_splits]
         self.frames = [f for f in _input_shards(inp, "frames") if f.split in self.written_splits]
-        style = pq.read_table(self.samples[0].path, columns=["prompt_style"]).column("prompt_style")
+        style = read_table(self.samples[0].path, columns=["prompt_style"]).column("prompt_style")
         self.prompt_cfg = resolve_prompt_config(cfg, corpus, str(style[0]) if len(style) else None)
         need = frames_schema(sorted(self.prompt_cfg.resolutions()))
         for f in self.frames:

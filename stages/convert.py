@@ -32,7 +32,13 @@ from solnav.pipeline.hashing import digest_of, fingerprints
 from solnav.pipeline.obs.actions import Action, action_chunk
 from solnav.pipeline.obs.prompt import PromptConfig, frame_steps, previous_actions, render_prompt
 from solnav.pipeline.portable import portable_name, public
-from solnav.pipeline.recorded import LeRobotConfig, play_back, read_lerobot_split
+from solnav.pipeline.recorded import (
+    EpisodeProblem,
+    LeRobotConfig,
+    check_playback,
+    play_back,
+    read_lerobot_split,
+)
 from solnav.pipeline.report import console
 from solnav.pipeline.shards import (
     CARD_LICENSE,
@@ -51,6 +57,7 @@ from solnav.pipeline.shards import (
     write_record,
     write_text_atomic,
 )
+from solnav.pipeline.sim import check_backend
 from solnav.pipeline.sim.base import ActionSpaceConfig, Pose, SimConfig, resolve_sim
 from solnav.pipeline.sim.replay import Replay
 from solnav.pipeline.sim.scene_io import scene_inputs
@@ -533,8 +540,8 @@ def convert_shard(task: ShardTask, tick: Any) -> dict[str, Any]:
                     )
                 else:
                     rep = _replay(sim, traj, cfg, color_table)
-            except (_TrajectoryProblem, PipelineError) as exc:
-                reason = getattr(exc, "reason", "replay_error")
+            except (_TrajectoryProblem, EpisodeProblem) as exc:  # the trajectory's own fault only:
+                reason = exc.reason  # anything else (a model, a library, the disk) stops the job
                 for ep in traj.episodes:
                     accounting.append(_skip_entry(ep, reason, f"trajectory {traj.frames_key}: {exc}"))
                 tick(len(traj.episodes))
@@ -709,6 +716,7 @@ def _read_split(cfg: ConvertConfig, split: str) -> Any:
         languages=cfg.languages or None,
         need_actions=cfg.actions == "gt",
         require_gt=cfg.actions == "gt",
+        forward_m=cfg.sim.actions.forward_m if cfg.actions == "gt" else None,
     )
 
 
@@ -759,6 +767,24 @@ class ConvertStage(BatchStage):
             for p, k in sorted(kinds.items())
         ]
         super().__init__(Path(cfg.out), stored, chash, digest_of(prints), prints, roots)
+
+    def validate(self) -> None:
+        """What every shard loads, loaded once before the out dir is touched: the colour table, the
+        simulator backend, and for recorded frames the segmentation model and the video decoder. A job
+        with nothing to convert is refused here too, naming why every episode was skipped."""
+        _color_table(self.cfg)
+        if self.cfg.dataset == "lerobot":
+            assert self.cfg.lerobot is not None
+            check_playback(self.cfg.lerobot, [Path(e.scene_path) for e in self.episodes])
+        else:
+            check_backend(self.cfg.sim)
+        if not self.episodes:
+            reasons = Counter(s.reason for s in self.skipped)
+            why = ", ".join(f"{r} {n}" for r, n in sorted(reasons.items())) or "no episode read"
+            raise PipelineError(
+                f"convert: nothing to convert in {self.cfg.episodes}: every episode of splits "
+                f"{self.cfg.splits} was skipped ({why}); nothing was written"
+            )
 
     def plan(self) -> list[ShardTask]:
         self.trajs, self.notes = group_trajectories(self.episodes, self.cfg.actions, self.cfg.share_paths)

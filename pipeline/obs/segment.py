@@ -26,7 +26,7 @@ import numpy as np
 
 from solnav.pipeline.compat import tomllib
 from solnav.pipeline.config import read_toml
-from solnav.pipeline.errors import PipelineError
+from solnav.pipeline.errors import PipelineError, SetupError
 from solnav.pipeline.obs.semantics import MPCAT40, MPCAT40_INDEX, UNKNOWN_CATEGORY, normalize_category
 
 DEFAULT_LABEL_MAP = "ade20k_mpcat40.toml"
@@ -97,6 +97,12 @@ def ade20k_labels() -> list[str]:
     return [pair[0] for pair in tomllib.loads(text)["labels"]]
 
 
+def _one_line(exc: BaseException) -> str:
+    """The first line of an error (transformers' offline errors run to a paragraph)."""
+    text = str(exc).strip()
+    return text.splitlines()[0] if text else type(exc).__name__
+
+
 def _device(name: str) -> str:
     import torch
 
@@ -128,7 +134,7 @@ class Segmenter:
                 AutoModelForUniversalSegmentation,
             )
         except ImportError:
-            raise PipelineError(
+            raise SetupError(
                 "segment.model: needs transformers and torch (pip install solnav-pipeline[segment])"
             ) from None
         try:
@@ -138,7 +144,7 @@ class Segmenter:
             except ValueError:  # Mask2Former / MaskFormer / OneFormer register as universal segmentation
                 model = AutoModelForUniversalSegmentation.from_pretrained(cfg.model)
         except (OSError, ValueError) as exc:
-            raise PipelineError(f"segment.model: cannot load {cfg.model!r}: {exc}") from None
+            raise SetupError(f"segment.model: cannot load {cfg.model!r}: {_one_line(exc)}") from None
         return cls(model, processor, load_label_map(cfg.label_map), cfg.device, cfg.batch_size)
 
     def __call__(self, frames: Sequence[np.ndarray]) -> list[np.ndarray]:

@@ -37,7 +37,7 @@ from typing import Any
 
 import numpy as np
 
-from solnav.pipeline.errors import PipelineError
+from solnav.pipeline.errors import PipelineError, SetupError
 from solnav.pipeline.obs.actions import Action
 from solnav.pipeline.obs.semantics import MPCAT40, MPCAT40_INDEX, normalize_category
 from solnav.pipeline.sim.base import Observation, Pose, SimConfig, quaternion_from_yaw, yaw_from_quaternion
@@ -61,14 +61,14 @@ up at the same baking time."""
 
 
 def import_habitat_sim() -> Any:
-    """habitat_sim (its log quiet unless the user set MAGNUM_LOG / HABITAT_SIM_LOG), or a PipelineError
+    """habitat_sim (its log quiet unless the user set MAGNUM_LOG / HABITAT_SIM_LOG), or a SetupError
     that says how to get it."""
     os.environ.setdefault("MAGNUM_LOG", "quiet")
     os.environ.setdefault("HABITAT_SIM_LOG", "quiet")
     try:
         import habitat_sim
     except ImportError as exc:
-        raise PipelineError(
+        raise SetupError(
             f"sim.backend 'habitat': habitat_sim is not importable ({exc}); install habitat-sim with conda "
             "(see docs/simulators.md) or use backend 'mesh'"
         ) from exc

@@ -29,6 +29,12 @@ START_TOLERANCE = 0.01
 """A first location within 1 cm of the start pose is the start itself (VLN-CE's gt includes it)."""
 MOVED = 1e-3
 """A backend step that moves less than 1 mm did not move (blocked)."""
+STEP_TOLERANCE = 0.05
+"""How much farther than one forward step (horizontally, in metres) consecutive gt locations may lie."""
+CLIMB_LIMIT = 0.5
+"""How far up or down (metres) one forward step may take the agent (a stair step, not a storey)."""
+BLOCKED_SHARE = 0.25
+"""The share of forward steps that may have added no location (blocked by an obstacle)."""
 
 
 @dataclass
@@ -64,6 +70,37 @@ def usable_locations(
     if not locations:
         return False
     return len(_targets(np.asarray(start, dtype=np.float64), locations)) <= forwards
+
+
+def location_problem(
+    start: Sequence[float], locations: Sequence[Sequence[float]], actions: Sequence[int], forward_m: float
+) -> str | None:
+    """Why gt ``locations`` cannot be where ``actions`` (SOL-Nav ids) took the agent, else None: more
+    new points than forward steps, more than :data:`BLOCKED_SHARE` of the forward steps adding none (a
+    truncated list), or a point farther than one forward step (+ :data:`STEP_TOLERANCE` horizontally,
+    :data:`CLIMB_LIMIT` vertically) from the one before it (a point outside the scene)."""
+    origin = np.asarray(start, dtype=np.float64)
+    targets = _targets(origin, locations)
+    skipped = len(locations) - len(targets)
+    forwards = sum(int(a) == Action.MOVE_FORWARD for a in actions)
+    if len(targets) > forwards:
+        return f"{len(targets)} new locations for {forwards} forward steps"
+    if forwards - len(targets) > BLOCKED_SHARE * forwards:
+        return (
+            f"{len(targets)} new locations for {forwards} forward steps: more than "
+            f"{BLOCKED_SHARE:.0%} of the forward steps would have been blocked (a truncated list?)"
+        )
+    prev = origin
+    for i, p in enumerate(targets):
+        flat = float(np.hypot(p[0] - prev[0], p[2] - prev[2]))
+        climb = float(abs(p[1] - prev[1]))
+        if flat > forward_m + STEP_TOLERANCE or climb > CLIMB_LIMIT:
+            return (
+                f"locations[{i + skipped}] lies {flat:.3g} m across and {climb:.3g} m up or down from the "
+                f"point before it; one forward step is {forward_m:g} m"
+            )
+        prev = p
+    return None
 
 
 def _targets(start: np.ndarray, locations: Sequence[Sequence[float]]) -> list[np.ndarray]:

@@ -3,6 +3,7 @@
 Rules, in order (the first failing one is the reason):
 
 - ``empty``: no word left after trimming whitespace, surrounding quotes and ``<think>`` blocks.
+- ``invalid_text``: not writable as UTF-8 (a lone surrogate, e.g. from a ``\\ud800`` escape in JSON).
 - ``multiline``: more than one non-empty line (a list of options, an explanation after the answer).
 - ``boilerplate``: chat preamble or refusal ("Sure, here is...", "Paraphrase:", "As an AI...").
 - ``too_short`` / ``too_long``: character length outside ``[min_ratio, max_ratio]`` x the original's.
@@ -24,8 +25,11 @@ from dataclasses import dataclass
 from functools import cache, lru_cache
 from typing import Any
 
+from solnav.pipeline.episodes import text_problem
+
 REASONS = (
     "empty",
+    "invalid_text",
     "multiline",
     "boilerplate",
     "too_short",
@@ -133,6 +137,8 @@ def check(
     norm, norm0 = normalize(candidate), normalize(original)
     if not norm:
         return "empty"
+    if text_problem(candidate) is not None:
+        return "invalid_text"
     if sum(1 for line in candidate.splitlines() if line.strip()) > 1:
         return "multiline"
     if _BOILERPLATE.match(candidate) or _BOILERPLATE_ANYWHERE.search(candidate):
