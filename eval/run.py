@@ -44,18 +44,22 @@ from solnav.eval.metrics import (
 from solnav.eval.policies import POLICIES, CheckpointPolicy, Policy, make_policy
 from solnav.pipeline.config import config_hash, to_dict
 from solnav.pipeline.episodes import Episode, episode_files, read_split
-from solnav.pipeline.errors import PipelineError
+from solnav.pipeline.errors import PipelineError, SetupError
 from solnav.pipeline.hashing import digest_of, fingerprints
+from solnav.pipeline.jsonio import read_json
 from solnav.pipeline.lock import out_dir_lock
 from solnav.pipeline.obs.prompt import PromptConfig
 from solnav.pipeline.obs.segment import SegmentConfig, SegmentedSimulator, cached_segmenter, model_source
+from solnav.pipeline.outdir import check_out_dir, entries, refuse_foreign
 from solnav.pipeline.report import console
 from solnav.pipeline.shards import (
     WriterOptions,
+    shard_files,
     write_json_atomic,
     write_shard,
     write_text_atomic,
 )
+from solnav.pipeline.sim import check_backend
 from solnav.pipeline.sim.base import SimConfig, resolve_sim
 from solnav.pipeline.sim.scene_io import scene_inputs
 from solnav.pipeline.spec import ObservationSpec, check_spec
@@ -301,6 +305,8 @@ def evaluate_episode(task: _Task, tick: Any = None) -> dict[str, Any]:
                 trace.positions, dist, trace.stop_called, ep.gt_locations, cfg.success_distance, cfg.dtw,
                 d0=ep.geodesic_distance,
             )  # fmt: skip
+    except SetupError:  # a model or backend that cannot load is the job's fault: it stops the eval
+        raise
     except PipelineError as exc:
         if tick:
             tick(1)
@@ -345,10 +351,10 @@ def selection_holdout(cfg: EvalConfig) -> tuple[set[str], list[str]]:
     path = None if cfg.checkpoint is None else cfg.checkpoint / "metrics.json"
     if path is None or not path.is_file():
         return set(), []
-    try:
-        selection = json.loads(path.read_text()).get("selection") or {}
-    except (OSError, ValueError, AttributeError) as exc:
-        raise PipelineError(f"{path}: unreadable train metrics ({exc})") from None
+    doc = read_json(path)
+    selection = (doc.get("selection") if isinstance(doc, dict) else None) or {}
+    if not isinstance(selection, dict):
+        raise PipelineError(f"{path}: field 'selection': expected an object")
     if selection.get("split") != cfg.split:
         return set(), []
     held = set(selection.get("held_out_episodes") or [])
@@ -416,10 +422,10 @@ def _load_records(out: Path, eps: list[Episode]) -> dict[str, dict[str, Any]]:
         p = out / "episodes" / record_name(ep.episode_id)
         if p.is_file():
             try:
-                rec = json.loads(p.read_text(encoding="utf-8"))
-            except json.JSONDecodeError:
+                rec = read_json(p)
+            except PipelineError:
                 continue  # never completed (records are written atomically, but be safe): redo it
-            if rec.get("episode_id") == ep.episode_id:
+            if isinstance(rec, dict) and rec.get("episode_id") == ep.episode_id:
                 found[ep.episode_id] = rec
     return found
 
@@ -504,14 +510,20 @@ def _input_files(cfg: EvalConfig, policy: str, eps: list[Episode]) -> list[Path]
     files = [f for _, ep, gt in episode_files(cfg.dataset, cfg.episodes, cfg.split, roles) for f in (ep, gt)]
     files += [f for scene in sorted({e.scene_path for e in eps}) for f in scene_inputs(scene)]
     if policy == "checkpoint" and cfg.checkpoint is not None:
-        names = (
-            "adapter_model.safetensors",
-            "adapter_config.json",
-            "train_config.json",
-            "observation_spec.json",
-        )
-        files += [cfg.checkpoint / n for n in names]
+        files += checkpoint_files(cfg.checkpoint)
+        if cfg.offline is not None:  # the teacher-forced scores read this corpus's shards
+            files += [cfg.offline / "manifest.json"] + shard_files(cfg.offline, "samples")
+            files += shard_files(cfg.offline, "frames")
     return [f for f in files if f.is_file()]
+
+
+def checkpoint_files(root: Path) -> list[Path]:
+    """Every file of a train output a policy loads (weights, configs, spec, tokenizer), not the Trainer's
+    intermediate ``checkpoints/``, caches, logs or the lock."""
+    skip = ("checkpoints", ".cache", "_logs", ".lock")
+    return sorted(
+        p for p in Path(root).rglob("*") if p.is_file() and p.relative_to(root).parts[0] not in skip
+    )
 
 
 class PolicyEval(BatchStage):
@@ -724,6 +736,21 @@ def _checkpoint(cfg: EvalConfig) -> CheckpointPolicy | None:
     return cp
 
 
+SUMMARY_FILES = ("summary.json", "metrics.md", "overview.png")
+"""What eval writes beside the policies' directories."""
+
+
+def check_eval_out(out: Path) -> None:
+    """The eval out dir holds one directory per policy (each checked as any stage's output is) and the
+    tables eval writes beside them once a policy has run there; anything else is refused, read only."""
+    if out.exists() and not out.is_dir():
+        raise PipelineError(f"{out}: not a directory (an output directory is needed)")
+    claimed = [check_out_dir(out / p, "eval") for p in POLICIES]
+    if out.is_dir():
+        ours = set(POLICIES) | (set(SUMMARY_FILES) if any(claimed) else set())
+        refuse_foreign(out, [n for n in entries(out) if n not in ours])
+
+
 def run(
     cfg: EvalConfig,
     *,
@@ -742,6 +769,10 @@ def run(
         raise PipelineError(f"eval.scenes: {cfg.scenes}: not a directory")
     cp = _checkpoint(cfg)
     obs, prompt = resolve_observing(cfg, cp)
+    check_backend(obs.sim)  # what every episode loads, loaded once before anything is written
+    if cfg.segment is not None:
+        cached_segmenter(cfg.segment)
+    check_eval_out(cfg.out)
     exclude, selection_warnings = selection_holdout(cfg)
     warnings = max_steps_warnings(cfg) + selection_warnings
     for w in warnings if progress else []:

@@ -11,10 +11,37 @@ from pathlib import Path
 from typing import Any
 
 import typer
+from typer.core import TyperGroup
 
-from solnav.pipeline.errors import PipelineError
+from solnav.pipeline.errors import PipelineError, naming
 
-app = typer.Typer(help="SOL-Nav structured observation language pipeline.", no_args_is_help=True)
+_CLICK = sys.modules[typer.BadParameter.__module__]
+"""The exceptions of the click that typer parses with (typer >= 0.2x vendors its own copy)."""
+
+
+class _OneLineErrors(TyperGroup):
+    """The root command. A usage error (``-j abc``, a missing argument, an unknown option) is reported
+    like every other refusal: one unwrapped ``error:`` line on stderr and exit 2, not a usage box."""
+
+    def main(self, *args: Any, standalone_mode: bool = True, **kwargs: Any) -> Any:
+        if not standalone_mode:
+            return super().main(*args, standalone_mode=False, **kwargs)
+        try:
+            code = super().main(*args, standalone_mode=False, **kwargs)
+        except _CLICK.ClickException as exc:
+            if type(exc).__name__ == "NoArgsIsHelpError":  # the help is already printed
+                sys.exit(exc.exit_code)
+            sys.stderr.write("error: " + " ".join(exc.format_message().split()) + "\n")
+            sys.exit(2 if isinstance(exc, _CLICK.UsageError) else exc.exit_code)
+        except (_CLICK.Abort, typer.Abort):
+            sys.stderr.write("error: aborted\n")
+            sys.exit(1)
+        sys.exit(code if isinstance(code, int) else 0)
+
+
+app = typer.Typer(
+    cls=_OneLineErrors, help="SOL-Nav structured observation language pipeline.", no_args_is_help=True
+)
 run_app = typer.Typer(
     help="Run a stage of a job manifest: convert, augment, train, eval.", no_args_is_help=True
 )
@@ -158,7 +185,10 @@ def _run_stage(stage: str, manifest: Path, overrides: list[str], as_json: bool, 
             from solnav.pipeline.report import print_config
 
             print_config(stage, to_dict(cfg))
-        return getattr(mod, fn_name)(cfg, progress=not as_json, **options)
+        # What every reader and writer names itself; this names the output for an error that does not
+        # (a full disk reported by a library without its file).
+        with naming(cfg.out, f"write the {stage} output"):
+            return getattr(mod, fn_name)(cfg, progress=not as_json, **options)
 
     result = _guard(go)
     if stage == "eval" and not as_json:

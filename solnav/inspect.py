@@ -23,16 +23,16 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import pyarrow.parquet as pq
 
 from solnav.pipeline.config import to_dict
 from solnav.pipeline.corpus import Corpus, FrameStore, row_noise
+from solnav.pipeline.episodes import inside
 from solnav.pipeline.errors import PipelineError
 from solnav.pipeline.obs.actions import ACTION_NAMES
 from solnav.pipeline.obs.grids import frame_to_json
 from solnav.pipeline.obs.noise import apply_noise
 from solnav.pipeline.obs.prompt import PromptConfig, action_steps, frame_steps, shown_frames
-from solnav.pipeline.shards import shard_files, write_text_atomic
+from solnav.pipeline.shards import read_table, shard_files, write_text_atomic
 
 MPCAT40_HEX: dict[str, str] = {
     "void": "#ffffff", "wall": "#aec7e8", "floor": "#708090", "chair": "#98df8a", "door": "#c5b0d5",
@@ -82,7 +82,7 @@ def _row(corpus: Corpus, sample_id: str) -> dict[str, Any]:
         if not sample_id.startswith(f"{split}/"):
             continue
         for f in corpus.sample_files(split):
-            t = pq.read_table(f, filters=[("sample_id", "==", sample_id)])
+            t = read_table(f, filters=[("sample_id", "==", sample_id)])
             if t.num_rows:
                 return t.to_pylist()[0]
     raise PipelineError(f"{corpus.root}: sample {sample_id!r} not found (ids look like 'train/12/0')")
@@ -172,6 +172,10 @@ def _scene_file(corpus: Corpus, scene: str, scenes: Path) -> Path:
         if path.endswith(f"/{scene}.glb"):
             rel = path.removeprefix("scenes/")
             found = Path(path) if Path(path).is_absolute() else scenes / rel
+            if not inside(found, scenes):
+                raise PipelineError(
+                    f"{corpus.root}/manifest.json: scene file {path!r} is outside --scenes {scenes}"
+                )
             if found.is_file():
                 return found
             raise PipelineError(f"--scenes: {found} not found (the corpus was rendered from {path})")
@@ -183,7 +187,7 @@ def _pose(corpus: Corpus, row: dict[str, Any]) -> Any:
 
     filters = [("frames_key", "==", row["frames_key"]), ("step", "==", int(row["step"]))]
     for f in shard_files(corpus.root, "frames", str(row["split"])):
-        t = pq.read_table(f, columns=["position", "yaw"], filters=filters)
+        t = read_table(f, columns=["position", "yaw"], filters=filters)
         if t.num_rows:
             r = t.to_pylist()[0]
             return Pose(np.asarray(r["position"], dtype=np.float64), float(r["yaw"]))

@@ -9,11 +9,14 @@ temporaries (hidden files), caches and the Trainer's intermediate ``checkpoints/
 from __future__ import annotations
 
 import fnmatch
-import json
+import re
 from pathlib import Path
 from typing import Any
 
 from solnav.pipeline.errors import PipelineError
+from solnav.pipeline.hashing import file_sha256
+from solnav.pipeline.jsonio import read_json
+from solnav.pipeline.shards import shard_files
 
 IGNORE = ["_*", ".*", "*/.*", "checkpoints/*", "*__pycache__*", "*.pyc"]
 """``fnmatch`` patterns on paths relative to the output dir (``*`` crosses ``/``, as in
@@ -35,10 +38,54 @@ def repo_type(out: Path) -> str:
         raise PipelineError(
             f"{out}: no manifest.json or train_config.json (not a finished corpus or checkpoint)"
         )
-    stage = json.loads(manifest.read_text(encoding="utf-8")).get("stage")
+    doc = read_json(manifest)
+    stage = doc.get("stage") if isinstance(doc, dict) else None
     if stage not in ("convert", "augment"):
         raise PipelineError(f"{out}: a {stage} output; push publishes corpora and checkpoints")
     return "dataset"
+
+
+def check_repo_id(repo_id: str) -> None:
+    """A Hub repo id (``user/name``), checked by ``huggingface_hub``'s own rule where it is installed."""
+    try:
+        from huggingface_hub.utils import HFValidationError, validate_repo_id
+    except ImportError:  # --dry-run works without the hub extra: the same rule, roughly
+        if not re.fullmatch(r"[\w][\w.-]{0,95}(/[\w][\w.-]{0,95})?", repo_id) or ".." in repo_id:
+            raise PipelineError(f"REPO_ID: {repo_id!r} is not a valid Hub repo id (user/name)") from None
+        return
+    try:
+        validate_repo_id(repo_id)
+    except HFValidationError as exc:
+        raise PipelineError(f"REPO_ID: {repo_id!r} is not a valid Hub repo id ({exc})") from None
+
+
+def verify(out: Path, kind: str) -> None:
+    """What a push sends is what the output says it is: every shard ``manifest.json`` lists is there
+    with its size and sha256, no shard is there that it does not list; a checkpoint has its adapter."""
+    out = Path(out)
+    if kind == "model":
+        for name in ("adapter_model.safetensors", "adapter_config.json"):
+            if not (out / name).is_file():
+                raise PipelineError(f"{out / name}: missing; the checkpoint is incomplete")
+        read_json(out / "adapter_config.json")
+        return
+    shards = read_json(out / "manifest.json").get("shards")
+    if not isinstance(shards, list) or not all(isinstance(s, dict) and "path" in s for s in shards):
+        raise PipelineError(f"{out / 'manifest.json'}: field 'shards': expected a list of shard records")
+    for s in shards:
+        path = out / str(s["path"])
+        if not path.is_file():
+            raise PipelineError(f"{path}: missing; manifest.json lists it ({s['path']})")
+        if path.stat().st_size != s.get("bytes") or file_sha256(path) != s.get("sha256"):
+            raise PipelineError(
+                f"{path}: differs from manifest.json (size or sha256); the corpus changed after it was "
+                "written: convert or augment it again"
+            )
+    listed = {str(s["path"]) for s in shards}
+    extra = [f"{k}/{p.name}" for k in ("samples", "frames") for p in shard_files(out, k)]
+    extra = [e for e in extra if e not in listed]
+    if extra:
+        raise PipelineError(f"{out / extra[0]}: a shard manifest.json does not list; remove it or rerun")
 
 
 def _ignored(rel: str) -> bool:
@@ -55,7 +102,9 @@ def publish_selection(out: Path) -> list[tuple[str, int]]:
 
 def push(out: Path, repo_id: str, *, private: bool, revision: str | None, dry_run: bool) -> dict[str, Any]:
     """List (``dry_run``) or upload what :func:`publish_selection` selects; returns the summary."""
+    check_repo_id(repo_id)
     kind = repo_type(out)
+    verify(out, kind)
     files = publish_selection(out)
     summary: dict[str, Any] = {
         "repo_id": repo_id,

@@ -25,7 +25,6 @@ from typing import Any
 import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
-import pyarrow.parquet as pq
 import torch
 
 from solnav.pipeline.corpus import Corpus, FrameStore, check_labels
@@ -33,7 +32,7 @@ from solnav.pipeline.errors import PipelineError
 from solnav.pipeline.obs.actions import CHUNK_SIZE
 from solnav.pipeline.obs.noise import NoiseConfig
 from solnav.pipeline.obs.prompt import PromptConfig
-from solnav.pipeline.shards import SAMPLES_SCHEMA, validate_schema
+from solnav.pipeline.shards import SAMPLES_SCHEMA, num_rows, open_shard, validate_schema
 
 # History blocks of every prompt style, with their age k (``[Time Step -k]`` / ``t-k``): the units the
 # truncation drops. The instruction and the current block (k = 0) never match.
@@ -188,14 +187,14 @@ def load_samples(corpora: Sequence[Corpus], split: str, cache_dir: Path | None =
     for k, corpus in enumerate(corpora):
         files = corpus.sample_files(split)
         for f in files:
-            validate_schema(pq.read_schema(f), _SAMPLE_NEEDED, f)
+            validate_schema(open_shard(f).schema_arrow, _SAMPLE_NEEDED, f)
             check_labels(f)
         if not files or corpus.num_samples(split) == 0:
             continue
         noisy = corpus.has_columns(split, list(NOISE_COLUMNS))
         ds = datasets.load_dataset(
             "parquet",
-            data_files={split: [str(f) for f in files]},
+            data_files={split: [str(f) for f in files if num_rows(f)]},  # datasets refuses 0-row files
             split=split,
             columns=list(SAMPLE_COLUMNS) + (list(NOISE_COLUMNS) if noisy else []),
             cache_dir=str(cache_dir) if cache_dir else None,

@@ -20,6 +20,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from solnav.pipeline.errors import PipelineError
+from solnav.pipeline.jsonio import read_json
 from solnav.pipeline.obs.actions import CHUNK_SIZE, NUM_ACTIONS
 
 POOLINGS = ("last_token", "mean", "cls")
@@ -313,6 +314,27 @@ def build_policy(
     return get_peft_model(policy, config)
 
 
+def adapter_config(adapter_dir: str | Path) -> Any:
+    """The PEFT config of a saved adapter, checked before PEFT reads it (an unknown ``peft_type`` or a
+    wrong field is a ``KeyError`` / ``TypeError`` deep inside PEFT otherwise), naming the file."""
+    from peft import PeftConfig
+    from peft.mapping import PEFT_TYPE_TO_CONFIG_MAPPING
+
+    path = Path(adapter_dir) / "adapter_config.json"
+    doc = read_json(path)
+    kind = doc.get("peft_type") if isinstance(doc, dict) else None
+    if not isinstance(kind, str) or kind not in PEFT_TYPE_TO_CONFIG_MAPPING:
+        raise PipelineError(
+            f"{path}: field 'peft_type': {kind!r} is not an adapter type PEFT knows (training writes 'LORA')"
+        )
+    try:
+        return PeftConfig.from_pretrained(str(adapter_dir))
+    except (KeyError, TypeError, ValueError, AttributeError) as exc:
+        raise PipelineError(
+            f"{path}: not a valid {kind} adapter config ({type(exc).__name__}: {exc})"
+        ) from None
+
+
 def load_policy(
     adapter_dir: str | Path, source: str, *, pooling: str, head: str, head_hidden: int = 0
 ) -> Any:
@@ -326,8 +348,9 @@ def load_policy(
     from safetensors import SafetensorError
 
     weights = Path(adapter_dir) / "adapter_model.safetensors"
+    config = adapter_config(adapter_dir)
     try:
-        model = PeftModel.from_pretrained(policy, str(adapter_dir), is_trainable=False)
+        model = PeftModel.from_pretrained(policy, str(adapter_dir), is_trainable=False, config=config)
     except (SafetensorError, OSError, ValueError) as exc:  # a truncated or corrupt adapter file
         raise PipelineError(f"{weights}: cannot load the adapter ({type(exc).__name__}: {exc})") from None
     model.eval()

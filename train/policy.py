@@ -17,7 +17,6 @@ mode, no dropout)::
 
 from __future__ import annotations
 
-import json
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -26,6 +25,7 @@ import numpy as np
 
 from solnav.pipeline.corpus import Corpus
 from solnav.pipeline.errors import PipelineError
+from solnav.pipeline.jsonio import read_json
 from solnav.pipeline.obs.actions import ACTION_NAMES, CHUNK_SIZE, NUM_ACTIONS
 from solnav.pipeline.obs.grids import Frame
 from solnav.pipeline.obs.prompt import PromptConfig, prompt_config_from_dict, render_prompt, style_of
@@ -41,23 +41,27 @@ def _load_info(root: Path) -> dict[str, Any]:
         raise PipelineError(f"{root}: no {CONFIG_FILE} (not a train output dir)")
     if not (root / "adapter_config.json").is_file():
         raise PipelineError(f"{root}: no adapter_config.json (training did not finish)")
+    info = read_json(cfg_file)
     try:
-        info = json.loads(cfg_file.read_text(encoding="utf-8"))
         info["config"]["pooling"]
-    except (json.JSONDecodeError, KeyError, TypeError) as exc:
-        raise PipelineError(f"{cfg_file}: malformed ({exc})") from None
+    except (KeyError, TypeError) as exc:
+        raise PipelineError(f"{cfg_file}: malformed (no {exc})") from None
     return info
 
 
-def _load_spec(root: Path) -> ObservationSpec | None:
+def _load_spec(root: Path, info: dict[str, Any]) -> ObservationSpec | None:
+    """The checkpoint's observation spec. ``train_config.json`` says whether training wrote one (its
+    corpora recorded one), so a deleted file is refused: the spec check would otherwise be skipped in
+    silence."""
     path = root / SPEC_FILE
     if not path.is_file():
+        if info.get("observation_spec"):
+            raise PipelineError(
+                f"{path}: missing; {CONFIG_FILE} records that training wrote it, and evaluation and "
+                "prediction check observations against it"
+            )
         return None
-    try:
-        doc = json.loads(path.read_text(encoding="utf-8"))
-    except json.JSONDecodeError as exc:
-        raise PipelineError(f"{path}: malformed JSON ({exc})") from None
-    return ObservationSpec.from_dict(doc, str(path))
+    return ObservationSpec.from_dict(read_json(path), str(path))
 
 
 def _local_source(root: Path, source: str) -> str:
@@ -89,7 +93,7 @@ class Policy:
         self.data_prompt = (
             prompt_config_from_dict(data_prompt, str(root / CONFIG_FILE)) if data_prompt else None
         )
-        self.spec = _load_spec(self.root)
+        self.spec = _load_spec(self.root, info)
         self.id2label = {
             int(k): v for k, v in (info.get("id2label") or dict(enumerate(ACTION_NAMES))).items()
         }

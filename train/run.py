@@ -18,27 +18,28 @@ import json
 import logging
 import os
 import time
-from collections.abc import Sequence
-from contextlib import nullcontext
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager, nullcontext
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
-import pyarrow.parquet as pq
 
 from solnav.pipeline.config import config_hash, from_dict, to_dict
 from solnav.pipeline.corpus import Corpus
-from solnav.pipeline.errors import PipelineError
+from solnav.pipeline.errors import PipelineError, SetupError, naming
 from solnav.pipeline.hashing import fingerprints, first_change
+from solnav.pipeline.jsonio import read_json
 from solnav.pipeline.lock import out_dir_lock
 from solnav.pipeline.logs import LOGGER, stage_log
 from solnav.pipeline.obs.actions import ACTION_NAMES
 from solnav.pipeline.obs.noise import NoiseConfig
 from solnav.pipeline.obs.prompt import PromptConfig
+from solnav.pipeline.outdir import check_out_dir, read_claim
 from solnav.pipeline.portable import portable_name, public
 from solnav.pipeline.report import heading, make_console
-from solnav.pipeline.shards import write_json_atomic, write_text_atomic
+from solnav.pipeline.shards import num_rows, read_table, shard_files, write_json_atomic, write_text_atomic
 from solnav.pipeline.spec import SPEC_FILE
 from solnav.train.card import (
     base_model_record,
@@ -245,13 +246,13 @@ def needs_frames(
         if not c.stored_matches(want):
             return True
         for s in splits:
-            if any(pq.read_metadata(f).num_rows and _nulls(f) for f in c.sample_files(s)):
+            if any(num_rows(f) and _nulls(f) for f in c.sample_files(s)):
                 return True
     return False
 
 
 def _nulls(path: Path) -> int:
-    return pq.read_table(path, columns=["prompt"]).column("prompt").null_count
+    return read_table(path, columns=["prompt"]).column("prompt").null_count
 
 
 def _console(progress: bool) -> Any:
@@ -265,10 +266,7 @@ def _finished(cfg: TrainConfig, chash: str) -> dict[str, Any] | None:
     cfg_path = out / CONFIG_FILE
     if not cfg_path.is_file():
         return None
-    try:
-        prev = json.loads(cfg_path.read_text(encoding="utf-8"))
-    except json.JSONDecodeError:
-        raise PipelineError(f"{cfg_path}: unreadable; remove {out} to start over") from None
+    prev = read_claim(cfg_path)
     if prev.get("config_hash") != chash:
         raise PipelineError(
             f"{out}: holds a train run with config hash {prev.get('config_hash')}, this config hashes to "
@@ -282,19 +280,54 @@ def _finished(cfg: TrainConfig, chash: str) -> dict[str, Any] | None:
         )
     if not (out / "metrics.json").is_file():
         return None
-    summary = json.loads((out / "metrics.json").read_text(encoding="utf-8"))["summary"]
+    summary = read_json(out / "metrics.json").get("summary")
+    if not isinstance(summary, dict):
+        return None  # an unfinished or damaged record: train (resuming from the last checkpoint)
     return {**summary, "out": str(out), "skipped": "already trained with this config"}
 
 
 def data_fingerprints(data: Sequence[Path], out: Path) -> dict[str, str]:
-    """sha256 of what identifies each training corpus: its ``manifest.json`` (which lists every shard's
-    sha256), else its shard files (another tool's corpus); keyed ``data<i>/<file>`` (``train.data[i]``),
-    so ``train_config.json`` names no local path."""
+    """sha256 of every file training reads from each corpus, by content (cached by path, size and
+    mtime): its ``manifest.json`` and every samples and frames shard, so an edited shard is never
+    "already trained"; keyed ``data<i>/<file>`` (``train.data[i]``), so ``train_config.json`` names no
+    local path."""
     files: list[Path] = []
     for d in map(Path, data):
-        files += [d / "manifest.json"] if (d / "manifest.json").is_file() else sorted(d.glob("*/*.parquet"))
+        files += [d / "manifest.json"] if (d / "manifest.json").is_file() else []
+        files += shard_files(d, "samples") + shard_files(d, "frames")
     roots = {f"data{i}": Path(d) for i, d in enumerate(data)}
     return {portable_name(p, out, roots): h for p, h in fingerprints(files).items()}
+
+
+def _preflight(cfg: TrainConfig) -> None:
+    """The checks that need nothing written, before the out dir is touched: the precision fits this
+    machine, the model's tokenizer and config load, the corpora open (schemas at the door)."""
+    from transformers import AutoConfig
+
+    from solnav.train.data import open_corpora
+    from solnav.train.model import load_tokenizer, resolve_model_source
+
+    precision_flags(cfg.precision)
+    source = resolve_model_source(cfg.model)
+    load_tokenizer(source, cfg.pooling)
+    try:
+        AutoConfig.from_pretrained(source)
+    except (OSError, ValueError) as exc:
+        raise SetupError(f"train.model: cannot load the config of {source!r}: {exc}") from None
+    open_corpora(cfg.data)
+
+
+@contextmanager
+def _writing(path: Path) -> Iterator[None]:
+    """Name ``path`` when a save fails in a library that does not say which file (a full disk in
+    transformers, safetensors or torch's ``PytorchStreamWriter``)."""
+    try:
+        with naming(path):
+            yield
+    except RuntimeError as exc:
+        if "write" not in str(exc).lower() and type(exc).__name__ != "SafetensorError":
+            raise
+        raise PipelineError(f"{path}: cannot write ({' '.join(str(exc).split())[:300]})") from None
 
 
 @dataclass
@@ -473,7 +506,7 @@ def _arguments(cfg: TrainConfig, train_samples: int, progress: bool) -> Any:
     )
 
 
-def _resolved(cfg: TrainConfig, chash: str, prep: _Prepared) -> dict[str, Any]:
+def _resolved(cfg: TrainConfig, chash: str, prep: _Prepared, spec: Any) -> dict[str, Any]:
     """``train_config.json``: what the checkpoint needs to be loaded and understood elsewhere."""
     from solnav.train.metrics import majority_classes
 
@@ -494,6 +527,8 @@ def _resolved(cfg: TrainConfig, chash: str, prep: _Prepared) -> dict[str, Any]:
         "majority_classes": majority_classes(prep.train_set.labels),
         "data": [data_record(c) for c in prep.corpora],
         "data_sha256": data_fingerprints(cfg.data, Path(cfg.out)),
+        # readers refuse the checkpoint if it is gone, rather than skip the spec check
+        "observation_spec": SPEC_FILE if spec is not None else None,
     }
 
 
@@ -561,6 +596,9 @@ def run(
     The out dir is locked for the run (the main process of a multi-GPU run holds the lock)."""
     chash = config_hash(cfg)
     main = os.environ.get("RANK", "0") == "0"
+    if main:
+        check_out_dir(Path(cfg.out), "train", claim=CONFIG_FILE)
+    _preflight(cfg)
     with out_dir_lock(Path(cfg.out), wait=wait) if main else nullcontext():
         done = _finished(cfg, chash)
         if done is not None:
@@ -586,7 +624,7 @@ def _train(cfg: TrainConfig, chash: str, progress: bool, callbacks: list[Any]) -
         logging.getLogger(f"{LOGGER}.train").warning("%s", warning)
     args = _arguments(cfg, len(prep.train_set), progress)
     spec = checkpoint_spec(prep.corpora, prep.prompt, prep.noise)
-    resolved = public(_resolved(cfg, chash, prep), out)  # published: no absolute path
+    resolved = public(_resolved(cfg, chash, prep, spec), out)  # published: no absolute path
     trainer = _trainer(cfg, prep, args, progress, callbacks)
     if args.should_save:  # the main process of a multi-GPU run
         out.mkdir(parents=True, exist_ok=True)
@@ -595,15 +633,18 @@ def _train(cfg: TrainConfig, chash: str, progress: bool, callbacks: list[Any]) -
             write_json_atomic(out / SPEC_FILE, spec.to_dict())
         write_json_atomic(out / "label_map.json", {str(i): n for i, n in enumerate(ACTION_NAMES)})
         write_json_atomic(out / "lengths.json", prep.lengths)
-        prep.tokenizer.save_pretrained(str(out / "tokenizer"))
+        with _writing(out / "tokenizer"):
+            prep.tokenizer.save_pretrained(str(out / "tokenizer"))
     last = get_last_checkpoint(str(out / "checkpoints")) if (out / "checkpoints").is_dir() else None
     if last:
         console.print(f"resuming from {last}")
     t0 = time.perf_counter()
-    result = trainer.train(resume_from_checkpoint=last)
+    with _writing(out / "checkpoints"):
+        result = trainer.train(resume_from_checkpoint=last)
     train_seconds = time.perf_counter() - t0
     if args.should_save:
-        trainer.model.save_pretrained(str(out))
+        with _writing(out / "adapter_model.safetensors"):
+            trainer.model.save_pretrained(str(out))
         point_adapter_at_base(out, resolved["base_model"])
     return _score(cfg, prep, trainer, result, train_seconds, resolved, spec)
 
@@ -658,7 +699,8 @@ def _score(
     }
     if not trainer.args.should_save:
         return summary
-    plot_curves(trainer.state.log_history, out / "curves.png", sel["majority_baseline"]["step0_accuracy"])
+    with _writing(out / "curves.png"):
+        plot_curves(trainer.state.log_history, out / "curves.png", sel["majority_baseline"]["step0_accuracy"])
     write_json_atomic(
         out / "metrics.json",
         {
