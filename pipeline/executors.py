@@ -13,6 +13,7 @@ import multiprocessing as mp
 import os
 import queue as queue_mod
 import signal
+import subprocess
 import sys
 import threading
 import time
@@ -20,7 +21,7 @@ from collections.abc import Callable, Sequence
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from typing import Any, Literal
 
-from solnav.pipeline.errors import PipelineError
+from solnav.pipeline.errors import PipelineError, SetupError
 
 ExecutorKind = Literal["local", "ray"]
 Tick = Callable[[int], None]
@@ -185,14 +186,22 @@ def _run_ray(
         raise PipelineError(
             "executor 'ray': ray is not installed (pip install 'solnav-pipeline[ray]')"
         ) from None
-    started = False
+    started, reaper = False, None
     if not ray.is_initialized():
         kwargs: dict[str, Any] = {"include_dashboard": False, "log_to_driver": False}
         if address:
             kwargs["address"] = address
         else:
             kwargs["num_cpus"] = jobs
-        ray.init(**kwargs)
+            reaper = _start_reaper()  # first: a driver killed inside ray.init leaves agents too
+        try:
+            ray.init(**kwargs)
+        except BaseException as exc:
+            _stop(reaper)
+            if not isinstance(exc, Exception):
+                raise
+            what = f"join the Ray cluster at {address}" if address else "start a local Ray instance"
+            raise SetupError(f"executor 'ray': cannot {what} ({' '.join(str(exc).split())})") from None
         started = True
     try:
         q = Queue()
@@ -220,6 +229,28 @@ def _run_ray(
     finally:
         if started:
             ray.shutdown()
+        _stop(reaper)
+
+
+def _start_reaper() -> subprocess.Popen:
+    """A watcher that ends the local cluster's processes if this driver dies (:mod:`.reaper`): Ray
+    ties only its raylet and GCS to the driver, the way the local pool ties its workers."""
+    return subprocess.Popen(
+        [sys.executable, "-m", "solnav.pipeline.reaper", str(os.getpid())],
+        stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+        start_new_session=True,
+    )  # fmt: skip
+
+
+def _stop(reaper: subprocess.Popen | None) -> None:
+    """The run ended with its driver alive: the watcher ends what ``ray.shutdown`` left running."""
+    if reaper is not None:
+        reaper.terminate()
+        try:
+            reaper.wait(timeout=15)
+        except subprocess.TimeoutExpired:
+            reaper.kill()
+            reaper.wait()
 
 
 def _drain_ray(q: Any, on_tick: Tick) -> None:
