@@ -336,6 +336,9 @@ class ShardTask:
     variants: dict[str, list[str]]
     source: str
     augment: bool
+    retry: bool = False
+    """Some of the shard's instructions got no answer (the endpoint was down): the shard is written,
+    originals kept, but not recorded as done, so a rerun asks again."""
 
 
 def augment_shard(task: ShardTask, tick: Any) -> dict[str, Any]:
@@ -367,6 +370,7 @@ def augment_shard(task: ShardTask, tick: Any) -> dict[str, Any]:
             "total": counts.total,
         },
         "skipped": counts.skipped,
+        "paraphrase_incomplete": task.retry,
     }
     write_record(out, shard.shard_id, chash, [info], extra)
     return extra
@@ -513,11 +517,17 @@ class AugmentStage(BatchStage):
                 tasks.append(CopyTask(s, self.out, self.job_hash))
                 continue
             augment = s.split in cfg.splits
-            wanted = {t for t, _ in _instructions([s])} if augment and outcome.variants else set()
-            variants = {t: v for t, v in outcome.variants.items() if t in wanted and v}
+            texts = {t for t, _ in _instructions([s])} if augment and pcfg.enabled else set()
+            variants = {t: v for t, v in outcome.variants.items() if t in texts and v}
             job = (self.out, self.job_hash, cfg, self.prompt_cfg, self.corpus, frame_files)
-            tasks.append(ShardTask(s, *job, variants, source, augment))
+            tasks.append(ShardTask(s, *job, variants, source, augment, bool(texts & outcome.failed)))
         return tasks
+
+    def is_done(self, unit: InputShard) -> bool:
+        """Done when its record validates and no paraphrase request of its instructions failed (an
+        environment fault is retried by the next run, never cached as done)."""
+        rec = load_valid_record(self.out, unit.unit_id, self.job_hash)
+        return rec is not None and not rec.get("paraphrase_incomplete")
 
     def finish(
         self, plan: Sequence[InputShard], results: list[Any], *, written: int, reused: int, work_s: float

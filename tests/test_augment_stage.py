@@ -310,6 +310,9 @@ def test_unreachable_endpoint_keeps_every_original(corpus: Path, tmp_path: Path)
     assert manifest["paraphrase"]["instructions_failed"] == 2
     assert manifest["paraphrase"]["errors"] == {"endpoint unreachable": 4}
     assert {r["instruction_source"] for r in _rows(out)} == {"original"}
+    # the environment's fault is not cached as done: a rerun asks again instead of "up to date"
+    again = run(_cfg(corpus, out, paraphrase=pcfg, noise_copies=1), progress=False)
+    assert again["status"] != "up to date" and again["paraphrase"]["errors"] == {"endpoint unreachable": 4}
 
 
 @pytest.mark.parametrize(

@@ -166,6 +166,8 @@ class ParaphraseOutcome:
     rejected: Counter = field(default_factory=Counter)
     errors: Counter = field(default_factory=Counter)
     failed_instructions: int = 0
+    failed: set[str] = field(default_factory=set)
+    """The instructions whose requests failed (none answered): a rerun asks for them again."""
     short_instructions: int = 0
     seconds: float = 0.0
 
@@ -342,7 +344,8 @@ def paraphrase_instructions(
             bar.close()
             if made is not None and backend is None:
                 made.close()
-    out.failed_instructions = sum(1 for t in failed if not out.variants[t])
+    out.failed = {t for t in failed if not out.variants[t]}
+    out.failed_instructions = len(out.failed)
     out.short_instructions = sum(1 for t, v in out.variants.items() if 0 < len(v) < cfg.variants)
     out.seconds = time.perf_counter() - t0
     return out
