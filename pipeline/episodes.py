@@ -214,6 +214,33 @@ class _SceneResolver:
         return p
 
 
+def _ground_truth(
+    entry: Any, start: Vec3, need_actions: bool, forward_m: float | None
+) -> tuple[tuple[int, ...] | None, tuple[Vec3, ...] | None]:
+    """An episode's gt ``(actions in SOL-Nav ids or None, locations or None)``; with ``forward_m``,
+    locations the actions cannot have walked are refused (``bad_locations``)."""
+    if entry is None:
+        raise _EpisodeProblem("missing_gt", None, "episode has no entry in the gt file")
+    if not isinstance(entry, dict):
+        raise _EpisodeProblem("bad_gt", None, "gt entry is not an object")
+    actions = locations = None
+    if need_actions:
+        raw = entry.get("actions")
+        if not isinstance(raw, list) or not raw:
+            raise _EpisodeProblem("bad_gt", "actions", f"expected a non-empty list, got {raw!r}")
+        try:
+            actions = tuple(int(a) for a in habitat_to_solnav(raw))
+        except PipelineError as exc:
+            raise _EpisodeProblem("action_out_of_range", "actions", str(exc)) from None
+    if entry.get("locations") is not None:
+        locations = _path(entry["locations"], "locations")
+    if forward_m and actions is not None and locations:
+        problem = location_problem(start, locations, actions, forward_m)
+        if problem is not None:
+            raise _EpisodeProblem("bad_locations", "locations", problem)
+    return actions, locations
+
+
 def _parse_episode(
     rec: dict[str, Any],
     gt: dict[str, Any] | None,
@@ -265,25 +292,7 @@ def _parse_episode(
 
     actions = locations = None
     if gt is not None:
-        entry = gt.get(eid)
-        if entry is None:
-            raise _EpisodeProblem("missing_gt", None, "episode has no entry in the gt file")
-        if not isinstance(entry, dict):
-            raise _EpisodeProblem("bad_gt", None, "gt entry is not an object")
-        if need_actions:
-            raw = entry.get("actions")
-            if not isinstance(raw, list) or not raw:
-                raise _EpisodeProblem("bad_gt", "actions", f"expected a non-empty list, got {raw!r}")
-            try:
-                actions = tuple(int(a) for a in habitat_to_solnav(raw))
-            except PipelineError as exc:
-                raise _EpisodeProblem("action_out_of_range", "actions", str(exc)) from None
-        if entry.get("locations") is not None:
-            locations = _path(entry["locations"], "locations")
-        if forward_m and actions is not None and locations:
-            problem = location_problem(start, locations, actions, forward_m)
-            if problem is not None:
-                raise _EpisodeProblem("bad_locations", "locations", problem)
+        actions, locations = _ground_truth(gt.get(eid), start, need_actions, forward_m)
     elif need_actions:
         raise _EpisodeProblem("missing_gt", None, "no gt file, and actions = 'gt' needs one")
 

@@ -625,8 +625,7 @@ def _train(cfg: TrainConfig, chash: str, progress: bool, callbacks: list[Any]) -
     args = _arguments(cfg, len(prep.train_set), progress)
     spec = checkpoint_spec(prep.corpora, prep.prompt, prep.noise)
     resolved = public(_resolved(cfg, chash, prep, spec), out)  # published: no absolute path
-    trainer = _trainer(cfg, prep, args, progress, callbacks)
-    if args.should_save:  # the main process of a multi-GPU run
+    if args.should_save:  # the main process of a multi-GPU run; the claim before Trainer's first file
         out.mkdir(parents=True, exist_ok=True)
         write_json_atomic(out / CONFIG_FILE, resolved)
         if spec is not None:
@@ -635,6 +634,7 @@ def _train(cfg: TrainConfig, chash: str, progress: bool, callbacks: list[Any]) -
         write_json_atomic(out / "lengths.json", prep.lengths)
         with _writing(out / "tokenizer"):
             prep.tokenizer.save_pretrained(str(out / "tokenizer"))
+    trainer = _trainer(cfg, prep, args, progress, callbacks)
     last = get_last_checkpoint(str(out / "checkpoints")) if (out / "checkpoints").is_dir() else None
     if last:
         console.print(f"resuming from {last}")
