@@ -97,6 +97,7 @@ def test_per_episode_problems_are_skipped_with_reasons(
     add("unknown_scene", lambda e: e.update(scene_id="synthetic/nowhere/nowhere.glb"))
     add("empty_instruction", lambda e: e["instruction"].update(instruction_text=""))
     add("start_not_navigable", lambda e: e.update(start_position=[500.0, e["start_position"][1], 500.0]))
+    del gt[str(next_id - 1)]["locations"]  # kept, they would not fit the moved start (bad_locations)
     add("action_out_of_range", lambda e: None)
     gt[str(next_id - 1)]["actions"] = [1, 7, 0]
     _write(ep_file, doc)
