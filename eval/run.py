@@ -570,6 +570,9 @@ class PolicyEval(BatchStage):
     def is_done(self, unit: _Task) -> bool:
         return unit.episode.episode_id in _load_records(self.out, [unit.episode])
 
+    def has_results(self) -> bool:
+        return any((self.out / "episodes").glob("*.json")) or (self.out / "summary.json").is_file()
+
     def close(self) -> None:
         close_cache()
 

@@ -394,45 +394,84 @@ def claim_out_dir(
     inputs_hash: str | None = None,
     inputs: dict[str, str] | None = None,
     roots: Mapping[str, Path] | None = None,
+    *,
+    results: bool = True,
 ) -> bool:
     """Bind ``out_dir`` to one config and the content of its input files: store them on first use,
     refuse others later (naming the first input file that changed, when ``inputs`` fingerprints are
     given). Returns True if the directory was already bound to this config and these inputs (a rerun).
+    ``results``: whether the directory holds results of its claim (completion records, a manifest); a
+    claim without any (a run that stopped before its first unit was done) is replaced, not refused, so a
+    setting or an input file fixed after such a stop runs: nothing of the old claim can mix in.
 
     ``config.json`` is published, so its config and input names are portable (:mod:`solnav.pipeline.portable`,
     ``roots`` name the input roots); the ``{absolute path: sha256}`` map the refusal names a file from is
     kept in ``_state/inputs.json``."""
-    from solnav.pipeline.hashing import first_change
     from solnav.pipeline.outdir import read_claim
     from solnav.pipeline.portable import public
 
     out_dir = Path(out_dir)
     p = out_dir / "config.json"
     if p.is_file():
-        prev = read_claim(p)
-        if prev["config_hash"] != config_hash or prev["stage"] != stage:
-            raise PipelineError(
-                f"{out_dir}: holds a {prev['stage']} run with config hash {prev['config_hash']}, "
-                f"this config hashes to {config_hash}; use another out dir or remove it (outputs never mix)"
-            )
-        if prev.get("inputs_sha256") != inputs_hash:
-            before = _local_inputs(out_dir, prev)
-            what = (
-                first_change(before, inputs)
-                if before is not None and inputs is not None
-                else f"inputs sha256 {prev.get('inputs_sha256')}, now {inputs_hash}"
-            )
-            raise PipelineError(
-                f"{out_dir}: was written from other input files ({what}); use another out dir or remove it "
-                "(it is never reported up to date for changed inputs)"
-            )
-        return True
+        problem = _claim_problem(out_dir, read_claim(p), stage, config_hash, inputs_hash, inputs)
+        if problem is None:
+            return True
+        if results:
+            raise PipelineError(problem)
     doc = {"stage": stage, "config_hash": config_hash, "inputs_sha256": inputs_hash}
     doc["config"] = public(config, out_dir, roots)
     if inputs is not None:
         write_json_atomic(out_dir / STATE_DIR / INPUTS_FILE, inputs)
         doc["inputs"] = public(inputs, out_dir, roots)
     write_json_atomic(p, doc)
+    return False
+
+
+def _claim_problem(
+    out_dir: Path,
+    prev: dict[str, Any],
+    stage: str,
+    config_hash: str,
+    inputs_hash: str | None,
+    inputs: dict[str, str] | None,
+) -> str | None:
+    """Why the claim ``prev`` is not this run's (another stage or config, other input files), or None."""
+    from solnav.pipeline.hashing import first_change
+
+    if prev["config_hash"] != config_hash or prev["stage"] != stage:
+        return (
+            f"{out_dir}: holds a {prev['stage']} run with config hash {prev['config_hash']}, "
+            f"this config hashes to {config_hash}; use another out dir or remove it (outputs never mix)"
+        )
+    if prev.get("inputs_sha256") == inputs_hash:
+        return None
+    before = _local_inputs(out_dir, prev)
+    what = (
+        first_change(before, inputs)
+        if before is not None and inputs is not None
+        else f"inputs sha256 {prev.get('inputs_sha256')}, now {inputs_hash}"
+    )
+    return (
+        f"{out_dir}: was written from other input files ({what}); use another out dir or remove it "
+        "(it is never reported up to date for changed inputs)"
+    )
+
+
+def has_records(out_dir: Path) -> bool:
+    """Whether ``out_dir`` holds a ``manifest.json`` or any completion record, whatever config they were
+    written for (an unreadable file under ``_state/`` counts: never assume it away)."""
+    out_dir = Path(out_dir)
+    if (out_dir / "manifest.json").is_file():
+        return True
+    for path in (out_dir / STATE_DIR).rglob("*.json"):
+        if path == out_dir / STATE_DIR / INPUTS_FILE:
+            continue
+        try:
+            doc = read_json(path)
+        except (OSError, PipelineError):
+            return True
+        if isinstance(doc, dict) and "shard" in doc:
+            return True
     return False
 
 

@@ -10,8 +10,9 @@ in this order, the same for every stage:
    stops the job before anything is written instead of failing (or being skipped) unit by unit; then
    the out dir is checked to be this project's (:mod:`solnav.pipeline.outdir`), read only;
 3. the out dir is locked for the run (:mod:`solnav.pipeline.lock`: a second run stops, or waits with
-   ``--wait``), claimed for this config (``config.json``; another config is refused) and temporaries a
-   killed run left are removed, under the lock;
+   ``--wait``), claimed for this config (``config.json``; another config is refused, unless the claim
+   has no results yet: a run that stopped before its first unit) and temporaries a killed run left are
+   removed, under the lock;
 4. units whose completion record validates are skipped; with nothing left and a finished output, the
    stage reports "up to date";
 5. ``tasks(todo)`` turns the pending units into picklable tasks (a stage may do shared work here once,
@@ -37,7 +38,7 @@ from solnav.pipeline.lock import out_dir_lock
 from solnav.pipeline.logs import stage_log
 from solnav.pipeline.outdir import check_out_dir
 from solnav.pipeline.report import RateProgress
-from solnav.pipeline.shards import claim_out_dir, load_valid_record, remove_temporaries
+from solnav.pipeline.shards import claim_out_dir, has_records, load_valid_record, remove_temporaries
 
 EXECUTORS = ("local", "ray")
 
@@ -121,6 +122,11 @@ class BatchStage:
         """Load and check what the units use (tables, models, backends); raise ``SetupError`` /
         ``PipelineError``. Runs before the out dir is touched."""
 
+    def has_results(self) -> bool:
+        """Whether the out dir holds results of its claim (a claim without any is replaced, not
+        refused: see :func:`~solnav.pipeline.shards.claim_out_dir`)."""
+        return has_records(self.out)
+
     def is_done(self, unit: Any) -> bool:
         return load_valid_record(self.out, unit.unit_id, self.job_hash) is not None
 
@@ -160,7 +166,14 @@ class BatchStage:
     def _run_locked(self, plan: list[Any], executor: str, jobs: int, address: str | None) -> dict[str, Any]:
         self.out.mkdir(parents=True, exist_ok=True)
         rerun = claim_out_dir(
-            self.out, self.name, self.stored, self.job_hash, self.inputs_hash, self.inputs, self.roots
+            self.out,
+            self.name,
+            self.stored,
+            self.job_hash,
+            self.inputs_hash,
+            self.inputs,
+            self.roots,
+            results=self.has_results(),
         )
         with stage_log(self.out, self.name) as log:
             log.info("%s: %s, config hash %s, %d units", self.name, self.out, self.job_hash[:16], len(plan))

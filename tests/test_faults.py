@@ -168,6 +168,24 @@ def test_an_invalid_colour_table_fails_before_the_claim_and_can_be_fixed_in_plac
     assert manifest["counts"]["converted"] == 1
 
 
+def test_a_claim_without_results_is_replaced_when_an_input_is_fixed(tiny_demo_out: tuple[Path, Path]) -> None:
+    """A fault only a unit meets (a corrupt scene file) stops the job after the claim; fixing the file
+    in place then converts: the claim holds no result, so nothing can mix and it is not refused."""
+    root, out = tiny_demo_out
+    glb = next((root / "scene_datasets").rglob("*.glb"))
+    good = glb.read_bytes()
+    glb.write_bytes(good[: len(good) // 3])
+    sets = [*demo_overrides(root, out), "convert.splits=['train']", "convert.limit=1"]
+    cfg = load_stage_config(DEMO_MANIFEST, "convert", ConvertConfig, sets)
+    with pytest.raises(PipelineError, match=rf"{glb}: cannot load glb"):
+        convert(cfg, progress=False)
+    glb.write_bytes(good)
+    assert convert(cfg, progress=False)["converted"] == 1
+    glb.write_bytes(good + b"\0")  # with results, a changed input is refused as before
+    with pytest.raises(PipelineError, match="was written from other input files"):
+        convert(cfg, progress=False)
+
+
 # --- 3. an out dir is ours or it is refused ----------------------------------------------------------------
 
 
@@ -238,10 +256,15 @@ def test_train_is_never_already_trained_on_an_edited_shard(demo_convert: Path, t
     (tmp_path / "train" / "train_config.json").write_text(json.dumps(record))
     (tmp_path / "train" / "metrics.json").write_text(json.dumps({"summary": {"steps": 1}}))
     assert _finished(cfg, chash)["skipped"] == "already trained with this config"
+    other = TrainConfig(data=[corpus], out=tmp_path / "train", batch_size=4)
+    with pytest.raises(PipelineError, match="holds a train run with config hash"):
+        _finished(other, config_hash(other))
     shard = sorted((corpus / "samples").glob("train-*.parquet"))[0]
     _edit_instruction(shard)  # manifest.json unchanged
     with pytest.raises(PipelineError, match=rf"input data0/samples/{shard.name} changed"):
         _finished(cfg, chash)
+    (tmp_path / "train" / "metrics.json").unlink()  # a run that stopped before its first checkpoint
+    assert _finished(other, config_hash(other)) is None  # is trained again, not refused
 
 
 def test_eval_identity_covers_the_whole_checkpoint_and_the_offline_corpus(

@@ -261,17 +261,22 @@ def _console(progress: bool) -> Any:
 
 
 def _finished(cfg: TrainConfig, chash: str) -> dict[str, Any] | None:
-    """A finished run's summary; refuses an out dir bound to another config."""
+    """A finished run's summary; refuses an out dir bound to another config or other data once it holds
+    results (a checkpoint, metrics); a claim without any (a run that stopped before its first
+    checkpoint) is simply trained again."""
     out = Path(cfg.out)
     cfg_path = out / CONFIG_FILE
     if not cfg_path.is_file():
         return None
     prev = read_claim(cfg_path)
-    if prev.get("config_hash") != chash:
+    started = (out / "metrics.json").is_file() or any((out / "checkpoints").glob("checkpoint-*"))
+    if prev.get("config_hash") != chash and started:
         raise PipelineError(
             f"{out}: holds a train run with config hash {prev.get('config_hash')}, this config hashes to "
             f"{chash}; use another train.out or remove it"
         )
+    if not started:
+        return None
     recorded, now = prev.get("data_sha256"), data_fingerprints(cfg.data, out)
     if isinstance(recorded, dict) and recorded != now:
         raise PipelineError(
