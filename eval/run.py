@@ -45,7 +45,7 @@ from solnav.eval.policies import POLICIES, CheckpointPolicy, Policy, make_policy
 from solnav.pipeline.config import config_hash, to_dict
 from solnav.pipeline.episodes import Episode, episode_files, read_split
 from solnav.pipeline.errors import PipelineError, SetupError
-from solnav.pipeline.hashing import digest_of, fingerprints
+from solnav.pipeline.hashing import digest_of, fingerprints, local_files
 from solnav.pipeline.jsonio import read_json
 from solnav.pipeline.lock import out_dir_lock
 from solnav.pipeline.obs.prompt import PromptConfig
@@ -222,10 +222,14 @@ def _policy(job: _Job) -> Policy:
     return _cached_policy(job.cfg, job.policy, job.threads)
 
 
+def _policy_key(cfg: EvalConfig, name: str) -> str:
+    return f"policy:{name}:{cfg.checkpoint}:{cfg.seed}:{cfg.forward_steps}:{cfg.random_probs}"
+
+
 def _cached_policy(cfg: EvalConfig, name: str, threads: int = 0) -> Policy:
     """A policy built once per process (a checkpoint loads its model once), shared by the driver and the
     inline executor's tasks."""
-    key = f"policy:{name}:{cfg.checkpoint}:{cfg.seed}:{cfg.forward_steps}:{cfg.random_probs}"
+    key = _policy_key(cfg, name)
     if key not in _CACHE:
         if name == "checkpoint" and threads > 0:
             import torch
@@ -509,8 +513,14 @@ def _input_files(cfg: EvalConfig, policy: str, eps: list[Episode]) -> list[Path]
     roles = cfg.roles if cfg.dataset == "rxr" else ("guide",)
     files = [f for _, ep, gt in episode_files(cfg.dataset, cfg.episodes, cfg.split, roles) for f in (ep, gt)]
     files += [f for scene in sorted({e.scene_path for e in eps}) for f in scene_inputs(scene)]
+    if cfg.segment is not None:  # the model's weights and label map decide every semantic cell
+        files += local_files(cfg.segment.model)
+        files += [cfg.segment.label_map] if cfg.segment.label_map is not None else []
     if policy == "checkpoint" and cfg.checkpoint is not None:
         files += checkpoint_files(cfg.checkpoint)
+        cp = _CACHE.get(_policy_key(cfg, "checkpoint"))
+        if isinstance(cp, CheckpointPolicy):  # and the base encoder it loads, when it is a local dir
+            files += local_files(cp.trained.base_source)
         if cfg.offline is not None:  # the teacher-forced scores read this corpus's shards
             files += [cfg.offline / "manifest.json"] + shard_files(cfg.offline, "samples")
             files += shard_files(cfg.offline, "frames")
@@ -751,7 +761,7 @@ def check_eval_out(out: Path) -> None:
     claimed = [check_out_dir(out / p, "eval") for p in POLICIES]
     if out.is_dir():
         ours = set(POLICIES) | (set(SUMMARY_FILES) if any(claimed) else set())
-        refuse_foreign(out, [n for n in entries(out) if n not in ours])
+        refuse_foreign(out, [n for n in entries(out) if n not in ours], "eval")
 
 
 def run(

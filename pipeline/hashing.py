@@ -93,3 +93,16 @@ def first_change(before: dict[str, str], now: dict[str, str]) -> str:
                 return f"input {path} is no longer read"
             return f"input {path} changed since this output was written (sha256 {a[:12]} -> {b[:12]})"
     return "the inputs differ"
+
+
+def local_files(source: str | Path | None) -> list[Path]:
+    """The files of a local model directory (every byte a stage loads from it), sorted; none for a hub
+    id or an empty setting. Hidden files and caches are left out."""
+    if not source or not Path(source).is_dir():
+        return []
+    root = Path(source)
+    return sorted(
+        p
+        for p in root.rglob("*")
+        if p.is_file() and not any(part.startswith(".") for part in p.relative_to(root).parts)
+    )

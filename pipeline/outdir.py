@@ -17,8 +17,8 @@ from typing import Any
 from solnav.pipeline.errors import PipelineError
 from solnav.pipeline.jsonio import read_json
 
-CLAIMS = {"config.json": "a {stage} output", "train_config.json": "a train output"}
-"""The claim file of each kind of output, and what a refusal calls an output that holds it."""
+CLAIMS = ("config.json", "train_config.json")
+"""The claim files of the outputs (the batch stages', train's), each naming its stage."""
 BEFORE_CLAIM = frozenset({".lock", ".cache", "_logs", "_state"})
 """What a run writes into ``out`` before its claim file (a run killed right then leaves them)."""
 SHOWN = 5
@@ -68,23 +68,26 @@ def check_out_dir(out: Path, stage: str, claim: str = "config.json") -> bool:
     if (out / claim).is_file():
         read_claim(out / claim)
         return True
-    names = entries(out)
-    for other, what in CLAIMS.items():
-        if other != claim and other in names:
-            doc = read_claim(out / other)
-            kind = what.format(stage=doc["stage"])
-            raise PipelineError(
-                f"{out}: holds {kind} ({other}, config hash {doc['config_hash'][:16]}), not a {stage} "
-                "output; use another out dir"
-            )
-    refuse_foreign(out, names)
+    refuse_foreign(out, entries(out), stage)
     return False
 
 
-def refuse_foreign(out: Path, names: list[str]) -> None:
-    """Refuse ``out`` when it holds ``names`` (entries this project did not write), listing them."""
+def refuse_foreign(out: Path, names: list[str], stage: str) -> None:
+    """Refuse ``out`` when it holds ``names`` (entries that are not ``stage``'s): another output's claim
+    file names that output, anything else is listed as files this project did not write."""
+    for claim in CLAIMS:
+        if claim in names:
+            doc = read_claim(out / claim)
+            raise PipelineError(
+                f"{out}: holds {_a(doc['stage'])} output ({claim}, config hash {doc['config_hash'][:16]}), "
+                f"not {_a(stage)} output; use another out dir"
+            )
     if names:
         raise PipelineError(
             f"{out}: holds files this project did not write ({describe(names)}); use a new or empty "
             "output directory (they would be replaced)"
         )
+
+
+def _a(stage: str) -> str:
+    return f"{'an' if stage[:1] in 'aeiou' else 'a'} {stage}"

@@ -335,7 +335,10 @@ def prompt(
     from solnav.pipeline.obs.prompt import prompt_from_json
 
     def go() -> str:
+        from solnav.pipeline.jsonio import read_json
+
         _choice("--style", style, STYLES)
+        read_json(file, "prompt input")  # malformed or too deeply nested: named here, the one JSON rule
         return prompt_from_json(file, style)
 
     sys.stdout.write(_guard(go))

@@ -468,7 +468,9 @@ class AugmentStage(BatchStage):
         stored = {**to_dict(cfg), "paraphrase": self.pcfg.public(), "prompt": to_dict(self.prompt_cfg)}
         identity = {**stored, "paraphrase": self.pcfg.identity()}
         shards = [*self.samples, *self.frames]
-        prints = fingerprints(s.path for s in shards)
+        # the input's manifest too: its spec and prompt config decide the rows written
+        read = [s.path for s in shards] + [p for p in [inp / "manifest.json"] if p.is_file()]
+        prints = fingerprints(read)
         roots = {"input": Path(cfg.input)}
         self.input_entries = [
             {

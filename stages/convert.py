@@ -28,7 +28,7 @@ from solnav.pipeline.config import config_hash, to_dict
 from solnav.pipeline.datacard import languages, schema_section, sources_section, usage_section
 from solnav.pipeline.episodes import Episode, Skipped, read_split
 from solnav.pipeline.errors import PipelineError
-from solnav.pipeline.hashing import digest_of, fingerprints
+from solnav.pipeline.hashing import digest_of, fingerprints, local_files
 from solnav.pipeline.obs.actions import Action, action_chunk
 from solnav.pipeline.obs.prompt import PromptConfig, frame_steps, previous_actions, render_prompt
 from solnav.pipeline.portable import portable_name, public
@@ -598,12 +598,19 @@ def _skip_entry(ep: Episode | Skipped, reason: str, detail: str) -> dict[str, An
 
 def input_files(cfg: ConvertConfig, files: Sequence[Path], episodes: Sequence[Episode]) -> dict[Path, str]:
     """Every file convert reads, with its kind: episode and gt files, the scene files of every scene an
-    episode uses, and the colour table."""
+    episode uses, the colour table; recorded frames: metadata, data and video files, and a local
+    segmentation model's files and label map."""
     if cfg.dataset == "lerobot":
         kinds = {
             p: "frames" if p.suffix in (".parquet", ".mp4") and "meta" not in p.parts else "meta"
             for p in files
         }
+        assert cfg.lerobot is not None
+        segment = cfg.lerobot.segment if not cfg.lerobot.semantic else None
+        if segment is not None:  # the model's weights and label map decide every semantic cell
+            kinds.update({p: "model" for p in local_files(segment.model)})
+            if segment.label_map is not None:
+                kinds[Path(segment.label_map)] = "label_map"
     else:
         kinds = {p: "gt" if p.name.endswith("_gt.json.gz") else "episodes" for p in files}
         for scene in sorted({ep.scene_path for ep in episodes}):
@@ -615,7 +622,7 @@ def input_files(cfg: ConvertConfig, files: Sequence[Path], episodes: Sequence[Ep
 
 def _identity(cfg: ConvertConfig, kinds: dict[Path, str]) -> dict[str, str]:
     """``{path: sha256}`` of the inputs (with ``hash_scenes = false``, scene files by size and mtime)."""
-    bulk = ("scene", "frames")
+    bulk = ("scene", "frames", "model")
     prints = fingerprints(p for p, k in kinds.items() if k not in bulk or cfg.hash_scenes)
     for p in kinds:
         if kinds[p] in bulk and not cfg.hash_scenes:
@@ -699,6 +706,11 @@ def input_roots(cfg: ConvertConfig) -> dict[str, Path]:
         roots["scenes"] = Path(cfg.scenes)
     if cfg.color_table is not None:
         roots["color_table"] = Path(cfg.color_table).parent
+    segment = cfg.lerobot.segment if cfg.lerobot is not None and not cfg.lerobot.semantic else None
+    if segment is not None and local_files(segment.model):
+        roots["segment_model"] = Path(segment.model)
+    if segment is not None and segment.label_map is not None:
+        roots["label_map"] = Path(segment.label_map).parent
     return roots
 
 

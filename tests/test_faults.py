@@ -108,6 +108,10 @@ def test_a_segmenter_that_cannot_load_stops_the_job_before_anything_is_written(
     tiny_segformer(model)  # the model becomes available: the rerun converts, it is not "up to date"
     summary = _lerobot(data, tmp_path / "out", **changes)
     assert summary["converted"] == 2 and summary["samples"] > 0
+    with (model / "config.json").open("a") as fh:  # the model's files are inputs too
+        fh.write("\n")
+    with pytest.raises(PipelineError, match=rf"input {model / 'config.json'} changed"):
+        _lerobot(data, tmp_path / "out", **changes)
 
 
 def test_a_missing_decoding_library_is_the_environments_fault(monkeypatch: pytest.MonkeyPatch) -> None:
@@ -226,6 +230,8 @@ def test_another_stages_output_is_refused_by_train_and_eval(demo_convert: Path, 
 
     with pytest.raises(PipelineError, match=r"holds a convert output \(config.json"):
         check_out_dir(demo_convert, "train", claim="train_config.json")
+    with pytest.raises(PipelineError, match=r"holds a convert output .*, not an eval output"):
+        check_eval_out(demo_convert)
     (tmp_path / "e").mkdir()
     (tmp_path / "e" / "notes.txt").write_text("x")
     with pytest.raises(PipelineError, match=r"holds files this project did not write \(notes.txt\)"):
@@ -491,6 +497,17 @@ def test_deeply_nested_json_is_refused_naming_the_file(demo_root: Path, episodes
             fh.write('{"episodes": ' + "[" * depth + "]" * depth + "}")
         with pytest.raises(PipelineError, match=rf"{ep_file}: JSON nested deeper than 64 levels"):
             read_split("r2r", episodes, SPLIT, demo_root / "scene_datasets")
+
+
+def test_deep_json_in_a_prompt_file_or_a_colour_table_is_one_line(tmp_path: Path) -> None:
+    from solnav.pipeline.obs.colors import load_color_table
+
+    deep = tmp_path / "deep.json"
+    deep.write_text("[" * 100_000 + "]" * 100_000)
+    res = _cli("prompt", str(deep))
+    assert res.exit_code == 2 and f"{deep}: JSON nested deeper" in _error_line(res.output)
+    with pytest.raises(PipelineError, match=f"{deep}: cannot parse colour table: JSON nested deeper"):
+        load_color_table(deep)
 
 
 def test_a_lerobot_json_task_without_its_field_or_truncated_is_skipped(

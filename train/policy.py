@@ -98,6 +98,8 @@ class Policy:
             int(k): v for k, v in (info.get("id2label") or dict(enumerate(ACTION_NAMES))).items()
         }
         self.device = next(model.parameters()).device
+        self.base_source: str | None = None
+        """Where the base encoder was loaded from (a local dir or hub id; set by :meth:`from_pretrained`)."""
 
     @classmethod
     def from_pretrained(
@@ -118,7 +120,9 @@ class Policy:
             root, source, pooling=cfg["pooling"], head=cfg["head"], head_hidden=cfg["head_hidden"]
         )
         model.to(torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu")))
-        return cls(model, tokenizer, root, info)
+        policy = cls(model, tokenizer, root, info)
+        policy.base_source = source
+        return policy
 
     # --- prompts ---
 

@@ -29,7 +29,7 @@ import numpy as np
 from solnav.pipeline.config import config_hash, from_dict, to_dict
 from solnav.pipeline.corpus import Corpus
 from solnav.pipeline.errors import PipelineError, SetupError, naming
-from solnav.pipeline.hashing import fingerprints, first_change
+from solnav.pipeline.hashing import fingerprints, first_change, local_files
 from solnav.pipeline.jsonio import read_json
 from solnav.pipeline.lock import out_dir_lock
 from solnav.pipeline.logs import LOGGER, stage_log
@@ -277,12 +277,16 @@ def _finished(cfg: TrainConfig, chash: str) -> dict[str, Any] | None:
         )
     if not started:
         return None
-    recorded, now = prev.get("data_sha256"), data_fingerprints(cfg.data, out)
-    if isinstance(recorded, dict) and recorded != now:
-        raise PipelineError(
-            f"{out}: was trained on other data ({first_change(recorded, now)}); use another train.out or "
-            "remove it (a changed corpus is never reported as already trained)"
-        )
+    for key, what, now in (
+        ("data_sha256", "data", data_fingerprints(cfg.data, out)),
+        ("model_sha256", "a base model", model_fingerprints(cfg.model, out)),
+    ):
+        recorded = prev.get(key)
+        if isinstance(recorded, dict) and recorded != now:
+            raise PipelineError(
+                f"{out}: was trained on other {what} ({first_change(recorded, now)}); use another train.out "
+                "or remove it (a changed input is never reported as already trained)"
+            )
     if not (out / "metrics.json").is_file():
         return None
     summary = read_json(out / "metrics.json").get("summary")
@@ -302,6 +306,15 @@ def data_fingerprints(data: Sequence[Path], out: Path) -> dict[str, str]:
         files += shard_files(d, "samples") + shard_files(d, "frames")
     roots = {f"data{i}": Path(d) for i, d in enumerate(data)}
     return {portable_name(p, out, roots): h for p, h in fingerprints(files).items()}
+
+
+def model_fingerprints(model: str, out: Path) -> dict[str, str]:
+    """sha256 of every file of a local base model, keyed ``model/<file>``: weights changed in place are
+    never "already trained"; a hub id has none (the hub's revision names it)."""
+    from solnav.train.model import resolve_model_source
+
+    root = Path(resolve_model_source(model))
+    return {portable_name(p, out, {"model": root}): h for p, h in fingerprints(local_files(root)).items()}
 
 
 def _preflight(cfg: TrainConfig) -> None:
@@ -532,6 +545,7 @@ def _resolved(cfg: TrainConfig, chash: str, prep: _Prepared, spec: Any) -> dict[
         "majority_classes": majority_classes(prep.train_set.labels),
         "data": [data_record(c) for c in prep.corpora],
         "data_sha256": data_fingerprints(cfg.data, Path(cfg.out)),
+        "model_sha256": model_fingerprints(cfg.model, Path(cfg.out)),
         # readers refuse the checkpoint if it is gone, rather than skip the spec check
         "observation_spec": SPEC_FILE if spec is not None else None,
     }

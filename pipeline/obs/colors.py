@@ -28,7 +28,9 @@ from typing import Any
 import numpy as np
 
 from solnav.pipeline.compat import tomllib
+from solnav.pipeline.config import read_toml
 from solnav.pipeline.errors import PipelineError
+from solnav.pipeline.jsonio import read_json
 
 DEFAULT_TABLE_FILE = "colors_default.toml"
 RULE_FUNCTION_VERSION = 2
@@ -267,12 +269,9 @@ def load_color_table(path: str | Path) -> ColorTable:
     if not p.is_file():
         raise PipelineError(f"{p}: colour table not found")
     try:
-        if p.suffix.lower() == ".json":
-            doc = json.loads(p.read_text(encoding="utf-8"))
-        else:
-            doc = tomllib.loads(p.read_text(encoding="utf-8"))
-    except (tomllib.TOMLDecodeError, json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise PipelineError(f"{p}: cannot parse colour table: {exc}") from exc
+        doc = read_json(p, "colour table") if p.suffix.lower() == ".json" else read_toml(p, "colour table")
+    except PipelineError as exc:  # malformed, or nested too deeply
+        raise PipelineError(f"{p}: cannot parse colour table: {str(exc).removeprefix(f'{p}: ')}") from None
     return color_table_from_dict(doc, str(p))
 
 
