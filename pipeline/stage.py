@@ -18,7 +18,9 @@ in this order, the same for every stage:
 5. ``tasks(todo)`` turns the pending units into picklable tasks (a stage may do shared work here once,
    e.g. augment's paraphrases), which ``run_tasks`` runs on the chosen executor with a progress bar;
 6. ``finish(plan, results, written, reused, work_s)`` writes the manifest (with the package version)
-   and returns the JSON-able summary.
+   and returns the JSON-able summary; unless ``nothing_made(plan)`` says that the units made nothing at
+   all: then their records are removed and the job stops (a run in which every unit failed never
+   records completion).
 """
 
 from __future__ import annotations
@@ -38,7 +40,13 @@ from solnav.pipeline.lock import out_dir_lock
 from solnav.pipeline.logs import stage_log
 from solnav.pipeline.outdir import check_out_dir
 from solnav.pipeline.report import RateProgress
-from solnav.pipeline.shards import claim_out_dir, has_records, load_valid_record, remove_temporaries
+from solnav.pipeline.shards import (
+    claim_out_dir,
+    has_records,
+    load_valid_record,
+    record_path,
+    remove_temporaries,
+)
 
 EXECUTORS = ("local", "ray")
 
@@ -139,6 +147,12 @@ class BatchStage:
     ) -> dict[str, Any]:
         raise NotImplementedError
 
+    def nothing_made(self, plan: Sequence[Any]) -> str | None:
+        """Why the finished units made nothing at all (every item of every unit skipped), else None.
+        Such a run records no completion: its units' records are removed and the job stops, so a fixed
+        setting or input reruns instead of meeting a finished empty output."""
+        return None
+
     def close(self) -> None:
         """Release what the tasks held in this process (the inline executor runs them here)."""
 
@@ -219,4 +233,9 @@ class BatchStage:
             bar.close()
             self.close()
         work_s = time.perf_counter() - t_work
+        why = self.nothing_made(plan)
+        if why is not None:
+            for unit in plan:
+                record_path(self.out, unit.unit_id).unlink(missing_ok=True)
+            raise PipelineError(why)
         return self.finish(plan, results, written=len(todo), reused=reused, work_s=work_s)

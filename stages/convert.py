@@ -807,6 +807,19 @@ class ConvertStage(BatchStage):
                 plan.append(ShardTask(self.out, split, i, len(pieces), tuple(piece), self.cfg, self.job_hash))
         return plan
 
+    def nothing_made(self, plan: Sequence[ShardTask]) -> str | None:
+        """Every trajectory of every shard skipped while replaying (``max_steps`` below every path, a
+        navigation map the starts all miss): the job converted nothing, which is not a corpus."""
+        records = [load_valid_record(self.out, t.shard_id, self.job_hash, verify_hash=False) for t in plan]
+        if any(r is None or r["frames"] for r in records):
+            return None
+        skips = [s.reason for s in self.skipped] + [a["reason"] for r in records for a in r["episodes"]]
+        why = ", ".join(f"{k} {n}" for k, n in sorted(Counter(skips).items()))
+        return (
+            f"convert: no episode of {self.cfg.episodes} was converted: all {len(skips)} were skipped "
+            f"({why}); nothing was recorded as done"
+        )
+
     def up_to_date(self, plan: Sequence[ShardTask]) -> dict[str, Any] | None:
         if not (self.out / "manifest.json").is_file():
             return None

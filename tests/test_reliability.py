@@ -266,10 +266,27 @@ def test_augment_refuses_action_ids_outside_the_action_space(demo_convert: Path,
 
 
 def test_an_empty_split_is_named_and_eval_of_nothing_exits_2(demo_root: Path, tmp_path: Path) -> None:
-    sets = [*demo_overrides(demo_root, tmp_path / "c"), "convert.splits=['val_seen', 'val_unseen']"]
+    root = tmp_path / "R2R"
+    shutil.copytree(demo_root / "datasets" / "R2R_VLNCE_synthetic", root)
+    gt_file = root / "val_unseen" / "val_unseen_gt.json.gz"
+    with gzip.open(gt_file, "rt") as fh:
+        gt = json.load(fh)
+    _write_gz(gt_file, {k: {**v, "actions": [1, 7, 0]} for k, v in gt.items()})  # every one skipped
+    sets = [
+        f'convert.episodes="{root}"',
+        f'convert.scenes="{demo_root / "scene_datasets"}"',
+        f'convert.out="{tmp_path / "c"}"',
+        "convert.splits=['val_seen', 'val_unseen']",
+    ]
+    summary = convert(load_stage_config(DEMO_MANIFEST, "convert", ConvertConfig, sets), progress=False)
+    assert summary["empty_splits"] == ["val_unseen"] and summary["converted"] > 0
+    # a job in which every trajectory is skipped while replaying converted nothing: it records nothing
+    sets[2] = f'convert.out="{tmp_path / "none"}"'
     cfg = load_stage_config(DEMO_MANIFEST, "convert", ConvertConfig, [*sets, "convert.max_steps=1"])
-    summary = convert(cfg, progress=False)
-    assert summary["empty_splits"] == ["val_seen", "val_unseen"] and summary["converted"] == 0
+    with pytest.raises(PipelineError, match=r"no episode .* was converted: .*too_long"):
+        convert(cfg, progress=False)
+    assert not (tmp_path / "none" / "manifest.json").exists()
+    assert [p.name for p in (tmp_path / "none" / "_state").iterdir()] == ["inputs.json"]
     eval_sets = [
         f'eval.episodes="{demo_root / "datasets" / "R2R_VLNCE_synthetic"}"',
         f'eval.scenes="{demo_root / "scene_datasets"}"',
