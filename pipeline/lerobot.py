@@ -254,6 +254,11 @@ def open_dataset(root: Path) -> Dataset:
     episodes = _v21_episodes(root, info) if v21 else _v30_episodes(root, info)
     tasks = _v21_tasks(root) if v21 else _v30_tasks(root)
     episodes.sort(key=lambda e: e.index)
+    twice = sorted({a.index for a, b in zip(episodes, episodes[1:]) if a.index == b.index})
+    if twice:
+        raise PipelineError(
+            f"{root / 'meta'}: episode_index {twice[0]} is listed twice in the episode metadata"
+        )
     return Dataset(
         root, info["codebase_version"], float(info["fps"]), info["features"], tasks, tuple(episodes)
     )

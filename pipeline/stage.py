@@ -29,12 +29,13 @@ import time
 from collections.abc import Mapping, Sequence
 from contextlib import nullcontext
 from importlib.metadata import PackageNotFoundError, version
+from importlib.util import find_spec
 from logging import Logger
 from pathlib import Path
 from typing import Any, ClassVar, Protocol
 
 from solnav.pipeline.config import config_hash
-from solnav.pipeline.errors import PipelineError
+from solnav.pipeline.errors import PipelineError, SetupError
 from solnav.pipeline.executors import TaskFn, run_tasks
 from solnav.pipeline.lock import out_dir_lock
 from solnav.pipeline.logs import stage_log
@@ -81,6 +82,8 @@ def check_options(executor: str, jobs: int) -> None:
         raise PipelineError(f"--executor: expected one of {', '.join(EXECUTORS)}, got {executor!r}")
     if jobs < 1:
         raise PipelineError(f"-j/--jobs: must be >= 1, got {jobs}")
+    if executor == "ray" and find_spec("ray") is None:
+        raise SetupError("--executor ray: ray is not installed (pip install 'solnav-pipeline[ray]')")
 
 
 class BatchStage:

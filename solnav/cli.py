@@ -439,7 +439,7 @@ def doctor(as_json: bool = typer.Option(False, "--json")) -> None:
     """Which Python, packages, simulator backends and devices are found."""
     from solnav.doctor import report
 
-    _emit(report(), as_json)
+    _emit(_guard(report), as_json)
 
 
 @bench_app.command("sop")

@@ -125,6 +125,15 @@ def test_a_missing_decoding_library_is_the_environments_fault(monkeypatch: pytes
     check_decoders({"array"}, "pyav")  # nothing to decode: nothing needed
 
 
+def test_a_missing_ray_is_refused_with_the_options(monkeypatch: pytest.MonkeyPatch) -> None:
+    from solnav.pipeline import stage
+
+    monkeypatch.setattr(stage, "find_spec", lambda name: None)
+    with pytest.raises(SetupError, match="--executor ray: ray is not installed"):
+        stage.check_options("ray", 2)
+    stage.check_options("local", 2)
+
+
 def test_a_setting_the_backend_refuses_stops_before_the_out_dir(demo_root: Path, tmp_path: Path) -> None:
     out = tmp_path / "c"
     res = _cli(*_convert_args(demo_root, out, "convert.sim.sparse_rays=0"))
@@ -466,6 +475,9 @@ def test_lerobot_lengths_and_truncated_data_files_skip_their_episode(rendered: l
     meta.write_text(json.dumps({**row, "length": row["length"] + 3}) + "\n")
     summary = _lerobot(data, tmp_path / "a")
     assert summary["skipped_by_reason"] == {"length_mismatch": 1} and summary["converted"] == 1
+    meta.write_text((json.dumps(row) + "\n") * 2)  # one episode listed twice: the metadata is wrong
+    with pytest.raises(PipelineError, match=r"episode_index 0 is listed twice"):
+        _lerobot(data, tmp_path / "dup")
     meta.write_text(json.dumps(row) + "\n")
     parquet = next(roots[1].glob("data/*/*.parquet"))
     parquet.write_bytes(parquet.read_bytes()[:300])
