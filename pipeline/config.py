@@ -90,6 +90,8 @@ def _coerce(value: Any, tp: Any, key: str) -> Any:
         args = get_args(tp)
         if value is None and type(None) in args:
             return None
+        if Path in args and isinstance(value, str) and not value.strip():
+            return _coerce(value, Path, key)  # an optional path left empty is still not the current dir
         errors = []
         for arg in args:
             if arg is type(None):

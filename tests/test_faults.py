@@ -211,6 +211,23 @@ def test_an_empty_out_is_an_error(demo_root: Path, tmp_path: Path, monkeypatch: 
     assert sorted(p.name for p in tmp_path.iterdir()) == ["README.md"]
 
 
+@pytest.mark.parametrize(
+    ("stage", "key"),
+    [("augment", "out"), ("augment", "input"), ("train", "out"), ("train", "data"), ("train", "model"),
+     ("eval", "out"), ("eval", "episodes"), ("eval", "checkpoint"), ("eval", "scenes")],
+)  # fmt: skip
+def test_an_empty_path_is_an_error_for_every_path_key(stage: str, key: str) -> None:
+    """Every key that names a path or a model, optional ones included: "" is never the current dir."""
+    from solnav.eval.run import EvalConfig
+    from solnav.stages.augment import AugmentConfig
+    from solnav.train.run import TrainConfig
+
+    cls = {"augment": AugmentConfig, "train": TrainConfig, "eval": EvalConfig}[stage]
+    value = '[""]' if key == "data" else '""'
+    with pytest.raises(PipelineError, match=rf"{stage}\.{key}(\[0\])?: expected .*, got an empty string"):
+        load_stage_config(DEMO_MANIFEST, stage, cls, [f"{stage}.{key}={value}"])
+
+
 def test_a_folder_of_someone_elses_files_is_refused_naming_them(demo_root: Path, tmp_path: Path) -> None:
     out = tmp_path / "mine"
     out.mkdir()
@@ -532,6 +549,18 @@ def test_a_lerobot_json_task_without_its_field_or_truncated_is_skipped(
     data = export(tmp_path / "data", [*changed, rendered[0]], version="v3.0", keep=KEEP)
     summary = _lerobot(data, tmp_path / "out")
     assert summary["skipped_by_reason"] == {"bad_task": 2} and summary["converted"] == 1
+
+
+def test_a_lerobot_task_that_is_not_valid_text_is_skipped(rendered: list, tmp_path: Path) -> None:
+    """The same text rule for recorded input: a ``\\ud800`` escape in ``tasks.jsonl`` is ``bad_text``."""
+    from solnav.pipeline.lerobot import EpisodeData
+
+    (ep, data), rest = rendered[0], rendered[1:]
+    bad = EpisodeData("walk past the \ud800 sofa", data.columns)
+    summary = _lerobot(
+        export(tmp_path / "data", [(ep, bad), *rest], version="v2.1", keep=KEEP), tmp_path / "o"
+    )
+    assert summary["skipped_by_reason"] == {"bad_text": 1} and summary["converted"] == len(rest)
 
 
 # --- 8. Ray: a driver's death ends the cluster it started --------------------------------------------------

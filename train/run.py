@@ -147,6 +147,8 @@ class TrainConfig:
     """Samples per split measured for the length report before training (0: all)."""
 
     def __post_init__(self) -> None:
+        if not self.model.strip():  # "" would resolve to the current directory as a local model
+            raise PipelineError("train.model: expected a hub id or a local path, got an empty string")
         for name in (
             "batch_size",
             "eval_batch_size",
