@@ -31,7 +31,13 @@ from solnav.pipeline.errors import PipelineError
 from solnav.pipeline.obs.actions import Action, to_action
 from solnav.pipeline.obs.colors import ColorTable
 from solnav.pipeline.obs.grids import Frame, extract_grids
-from solnav.pipeline.obs.prompt import PromptConfig, frame_steps, previous_actions, render_prompt
+from solnav.pipeline.obs.prompt import (
+    PromptConfig,
+    frame_steps,
+    previous_actions,
+    prompt_inputs,
+    render_inputs,
+)
 from solnav.pipeline.sim.base import Pose, Simulator
 
 Strategy = Literal["first", "chunk", "chain"]
@@ -104,12 +110,14 @@ def run_episode(
                 extract_grids(obs.rgb, obs.depth, obs.semantic, obs.semantic_table, resolutions, color_table)
             )
             if query or record:
-                prompt = render_prompt(
+                inputs = prompt_inputs(
                     [frames[s] for s in frame_steps(t, prompt_cfg)],
                     episode.instruction,
                     prompt_cfg,
                     previous_actions(trace.actions, t, prompt_cfg),
                 )
+                shown = getattr(policy, "observe", None)  # an ablated checkpoint replaces a part
+                prompt = render_inputs(shown(inputs) if shown else inputs, prompt_cfg)
             trace.timings["render"].append(t1 - t0)
             trace.timings["sop"].append(time.perf_counter() - t1)
             if record:

@@ -153,9 +153,10 @@ def episode_metrics(
     return out
 
 
-def summarize(rows: Iterable[Mapping[str, Any]]) -> dict[str, Any]:
+def summarize(rows: Iterable[Mapping[str, Any]], seed: int = 0) -> dict[str, Any]:
     """Plain means over episodes (VLN-CE's aggregation). NE is averaged over episodes whose final
-    position reaches the goal at all; ``unreachable`` counts the others (their NE is ``inf``)."""
+    position reaches the goal at all; ``unreachable`` counts the others (their NE is ``inf``).
+    ``ci95``: 95% intervals of the means (:func:`intervals`)."""
     rows = [r for r in rows if r.get("ne") is not None]
     out: dict[str, Any] = {"episodes": len(rows)}
     if not rows:
@@ -169,7 +170,105 @@ def summarize(rows: Iterable[Mapping[str, Any]]) -> dict[str, Any]:
     for key in ("ndtw", "sdtw"):
         vals = [r[key] for r in rows if r.get(key) is not None]
         out[key] = float(np.mean(vals)) if vals else None
+    out["ci95"] = intervals(rows, seed)
     return out
+
+
+# --- uncertainty -------------------------------------------------------------------------------------
+
+BOOTSTRAP_RESAMPLES = 2000
+RATE_KEYS = ("success", "oracle_success")
+"""Per-episode 0/1 metrics: Wilson score intervals."""
+MEAN_KEYS = ("ne", "spl", "path_length", "ndtw", "sdtw")
+"""Per-episode real-valued metrics: percentile bootstrap intervals of the mean."""
+
+
+def wilson(successes: float, n: int, z: float = 1.96) -> list[float] | None:
+    """Wilson score interval of a proportion (Wilson 1927): unlike the normal approximation it stays
+    inside [0, 1] and is not empty at 0 or n successes, which small eval splits hit."""
+    if n <= 0:
+        return None
+    p = successes / n
+    denom = 1 + z * z / n
+    centre = (p + z * z / (2 * n)) / denom
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
+    return [max(0.0, centre - half), min(1.0, centre + half)]
+
+
+def bootstrap_mean(
+    values: Sequence[float], seed: int = 0, resamples: int = BOOTSTRAP_RESAMPLES
+) -> list[float] | None:
+    """Percentile bootstrap 95% interval of the mean (episodes resampled with replacement, seeded)."""
+    v = np.asarray([x for x in values if x is not None and math.isfinite(x)], dtype=np.float64)
+    if len(v) == 0:
+        return None
+    idx = np.random.default_rng(seed).integers(0, len(v), size=(resamples, len(v)))
+    means = v[idx].mean(axis=1)
+    return [float(np.percentile(means, 2.5)), float(np.percentile(means, 97.5))]
+
+
+def intervals(rows: Sequence[Mapping[str, Any]], seed: int = 0) -> dict[str, list[float] | None]:
+    """95% intervals of every summarised metric: Wilson for SR / OS, bootstrap for NE / SPL / PL / nDTW /
+    SDTW (NE over the episodes that reach the goal at all, as its mean)."""
+    out: dict[str, list[float] | None] = {}
+    for key in RATE_KEYS:
+        out[key] = wilson(sum(float(r[key]) for r in rows), len(rows))
+    for key in MEAN_KEYS:
+        out[key] = bootstrap_mean([r.get(key) for r in rows], seed)
+    return out
+
+
+def paired_difference(
+    rows: Sequence[Mapping[str, Any]], baseline: Sequence[Mapping[str, Any]], seed: int = 0
+) -> dict[str, Any]:
+    """Mean difference (policy minus baseline) of each metric over the episodes both evaluated, with a
+    paired bootstrap 95% interval (the same episodes resampled for both), so the two policies' shared
+    episode difficulty cancels out."""
+    base = {r["episode_id"]: r for r in baseline if r.get("ne") is not None}
+    pairs = [(r, base[r["episode_id"]]) for r in rows if r.get("ne") is not None and r["episode_id"] in base]
+    out: dict[str, Any] = {"episodes": len(pairs)}
+    for key in (*RATE_KEYS, *MEAN_KEYS):
+        d = [
+            float(a[key]) - float(b[key])
+            for a, b in pairs
+            if a.get(key) is not None
+            and b.get(key) is not None
+            and math.isfinite(float(a[key]) - float(b[key]))
+        ]
+        out[key] = {"mean": float(np.mean(d)) if d else None, "ci95": bootstrap_mean(d, seed)}
+    return out
+
+
+def paired_table(paired: Mapping[str, Mapping[str, Mapping[str, Any]]]) -> str:
+    """Markdown table of :func:`paired_difference` results: one row per (policy, baseline)."""
+    cols = (
+        ("SR", "success", 100.0),
+        ("OS", "oracle_success", 100.0),
+        ("NE", "ne", 1.0),
+        ("SPL", "spl", 100.0),
+    )
+    lines = [
+        "| policy | minus | episodes | " + " | ".join(f"d{c} [95% CI]" for c, _, _ in cols) + " |",
+        "|---|---|---:|" + "|".join("---:" for _ in cols) + "|",
+    ]
+    for name, against in paired.items():
+        for base, diff in against.items():
+            cells = [
+                _with_interval(diff[k]["mean"], diff[k]["ci95"], scale, "{:+.1f}" if scale > 1 else "{:+.2f}")
+                for _, k, scale in cols
+            ]
+            lines.append(f"| {name} | {base} | {diff['episodes']} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def _with_interval(value: float | None, ci: Sequence[float] | None, scale: float, fmt: str) -> str:
+    if value is None:
+        return "-"
+    text = fmt.format(value * scale)
+    if ci:
+        plain = fmt.replace("+", "")
+        text += f" [{plain.format(ci[0] * scale)}, {plain.format(ci[1] * scale)}]"
+    return text
 
 
 LONG_RUN = 50
@@ -243,22 +342,25 @@ _TABLE_COLUMNS = (
 )
 
 
-def metrics_rows(summaries: Mapping[str, Mapping[str, Any]]) -> tuple[list[str], list[tuple[str, list[str]]]]:
+def metrics_rows(
+    summaries: Mapping[str, Mapping[str, Any]], intervals: bool = False
+) -> tuple[list[str], list[tuple[str, list[str]]]]:
     """Column names and, per policy, its formatted cells: NE / PL in metres, the rates in percent (as
-    papers print); ``-`` where a metric is missing."""
+    papers print); ``-`` where a metric is missing; with ``intervals``, each mean's 95% interval."""
     rows = []
     for name, s in summaries.items():
         cells = []
         for _, key, scale, fmt in _TABLE_COLUMNS:
             v = s.get(key)
-            cells.append("-" if v is None else fmt.format(v * scale))
+            ci = (s.get("ci95") or {}).get(key) if intervals else None
+            cells.append(_with_interval(v, ci, scale, fmt))
         rows.append((name, cells))
     return [c[0] for c in _TABLE_COLUMNS], rows
 
 
-def metrics_table(summaries: Mapping[str, Mapping[str, Any]]) -> str:
-    """Markdown table, one row per policy (:func:`metrics_rows`)."""
-    head, rows = metrics_rows(summaries)
+def metrics_table(summaries: Mapping[str, Mapping[str, Any]], intervals: bool = True) -> str:
+    """Markdown table, one row per policy (:func:`metrics_rows`), with 95% intervals."""
+    head, rows = metrics_rows(summaries, intervals)
     lines = ["| policy | " + " | ".join(head) + " |", "|---|" + "|".join("---:" for _ in head) + "|"]
     lines += [f"| {name} | " + " | ".join(cells) + " |" for name, cells in rows]
     return "\n".join(lines) + "\n"

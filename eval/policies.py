@@ -10,16 +10,36 @@ from __future__ import annotations
 
 import zlib
 from pathlib import Path
-from typing import Protocol
+from typing import Any, Protocol
 
 import numpy as np
 
 from solnav.pipeline.episodes import Episode
 from solnav.pipeline.errors import PipelineError
 from solnav.pipeline.obs.actions import CHUNK_SIZE, NUM_ACTIONS, Action, action_chunk
-from solnav.pipeline.obs.prompt import PromptConfig
+from solnav.pipeline.obs.prompt import PromptConfig, PromptInputs, replace_part
 
 POLICIES = ("checkpoint", "oracle", "random", "forward", "stop")
+ABLATIONS = ("grids_swapped", "grids_blank")
+"""Closed-loop variants of the checkpoint (``eval.policies`` entries ``checkpoint:<ablation>``): every
+prompt's grids taken from a random sample of the donor corpus's split, or blanked; the previous actions
+and the instruction stay the episode's own. A policy that reads its observation loses success."""
+
+
+def split_policy_name(name: str) -> tuple[str, str | None]:
+    """``"checkpoint:grids_swapped"`` -> ``("checkpoint", "grids_swapped")``; a plain name has no
+    ablation. Raises naming the known names."""
+    base, _, ablation = name.partition(":")
+    known = ", ".join([*POLICIES, *(f"checkpoint:{a}" for a in ABLATIONS)])
+    if base not in POLICIES or (ablation and (base != "checkpoint" or ablation not in ABLATIONS)):
+        raise PipelineError(f"eval.policies: unknown policy {name!r} (known: {known})")
+    return base, ablation or None
+
+
+def policy_dir(name: str) -> str:
+    """The output directory of a policy (``checkpoint:grids_swapped`` -> ``checkpoint-grids_swapped``)."""
+    return name.replace(":", "-")
+
 
 RANDOM_PROBS = (0.02, 0.15, 0.15, 0.68)
 """stop / left / right / forward: VLN-CE's RandomAgent (``vlnce_baselines/nonlearning_agents.py``) samples
@@ -120,12 +140,20 @@ class StopPolicy:
 
 
 class CheckpointPolicy:
-    """A trained model (a train output dir), queried with the prompt of the current step."""
+    """A trained model (a train output dir), queried with the prompt of the current step; with an
+    ``ablation``, the grids of every prompt are replaced first (:data:`ABLATIONS`)."""
 
     name = "checkpoint"
     needs_prompt = True
 
-    def __init__(self, checkpoint: Path) -> None:
+    def __init__(
+        self,
+        checkpoint: Path,
+        ablation: str | None = None,
+        donors: Path | None = None,
+        split: str = "",
+        seed: int = 0,
+    ) -> None:
         if not Path(checkpoint).exists():
             raise PipelineError(
                 f"eval.checkpoint: {checkpoint}: not found (train first, or point at a train output dir)"
@@ -134,13 +162,31 @@ class CheckpointPolicy:
 
         self.trained = TrainedPolicy.from_pretrained(checkpoint)
         self.checkpoint = Path(checkpoint)
+        self.ablation = ablation
+        self.name = f"checkpoint:{ablation}" if ablation else "checkpoint"
+        self._seed = seed
+        self._rng = np.random.default_rng(seed)
+        self._trajectory = ""
+        self._donors: Any = None
+        if ablation == "grids_swapped":
+            self._donors = _Donors(donors, split, self.trained.prompt_config)
 
     @property
     def prompt_config(self) -> PromptConfig:
         return self.trained.prompt_config
 
     def reset(self, episode: Episode) -> None:
-        return None
+        self._rng = np.random.default_rng([self._seed, zlib.crc32(episode.episode_id.encode())])
+        self._trajectory = episode.trajectory_id
+
+    def observe(self, inputs: PromptInputs) -> PromptInputs:
+        """The prompt inputs this policy is shown at a step (the ablation applied)."""
+        cfg = self.prompt_config
+        if self.ablation == "grids_blank":
+            return replace_part(inputs, "grids", cfg)
+        if self.ablation == "grids_swapped":
+            return replace_part(inputs, "grids", cfg, self._donors.draw(self._rng, self._trajectory))
+        return inputs
 
     def predict(self, t: int, prompt: str | None) -> list[int]:
         if prompt is None:
@@ -149,20 +195,54 @@ class CheckpointPolicy:
         return [int(a) for a in np.asarray(chunks)[0]]
 
 
+class _Donors:
+    """The samples whose grids a ``grids_swapped`` checkpoint is shown: a corpus split, read once."""
+
+    def __init__(self, root: Path | None, split: str, cfg: PromptConfig) -> None:
+        from solnav.pipeline.corpus import Corpus
+
+        if root is None:
+            raise PipelineError(
+                "eval.policies: 'checkpoint:grids_swapped' needs a corpus to take grids from "
+                "(eval.offline or eval.donors)"
+            )
+        self.corpus = Corpus.open(root)
+        columns = ["sample_id", "split", "instruction", "step", "frames_key", "trajectory_id"]
+        self.rows = self.corpus.samples(split, columns)
+        if not self.rows:
+            raise PipelineError(f"{root}/samples: split {split!r} has no samples to take grids from")
+        self.cfg = cfg
+        self.store = self.corpus.frames(sorted(cfg.resolutions()), [split])
+
+    def draw(self, rng: np.random.Generator, trajectory: str) -> PromptInputs:
+        """A random sample's prompt inputs, from another trajectory than the episode's when there is one."""
+        for _ in range(16):
+            row = self.rows[int(rng.integers(len(self.rows)))]
+            if str(row["trajectory_id"]) != str(trajectory):
+                break
+        return self.corpus.inputs(row, self.cfg, self.store, noise=False)
+
+
 def make_policy(
-    name: str, *, checkpoint: Path | None, seed: int, forward_steps: int, random_probs: tuple[float, ...]
+    name: str,
+    *,
+    checkpoint: Path | None,
+    seed: int,
+    forward_steps: int,
+    random_probs: tuple[float, ...],
+    donors: Path | None = None,
+    split: str = "",
 ) -> Policy:
     """Build a policy by name (``eval.policies`` entries)."""
-    if name == "oracle":
+    base, ablation = split_policy_name(name)
+    if base == "oracle":
         return OraclePolicy()
-    if name == "random":
+    if base == "random":
         return RandomPolicy(seed, random_probs)
-    if name == "forward":
+    if base == "forward":
         return ForwardPolicy(forward_steps)
-    if name == "stop":
+    if base == "stop":
         return StopPolicy()
-    if name == "checkpoint":
-        if checkpoint is None:
-            raise PipelineError("eval.checkpoint: required for policy 'checkpoint' (a train output dir)")
-        return CheckpointPolicy(checkpoint)
-    raise PipelineError(f"eval.policies: unknown policy {name!r} (known: {', '.join(POLICIES)})")
+    if checkpoint is None:
+        raise PipelineError(f"eval.checkpoint: required for policy {name!r} (a train output dir)")
+    return CheckpointPolicy(checkpoint, ablation, donors, split, seed)

@@ -39,9 +39,18 @@ from solnav.eval.metrics import (
     behaviour_table,
     episode_metrics,
     metrics_table,
+    paired_difference,
+    paired_table,
     summarize,
 )
-from solnav.eval.policies import POLICIES, CheckpointPolicy, Policy, make_policy
+from solnav.eval.policies import (
+    POLICIES,
+    CheckpointPolicy,
+    Policy,
+    make_policy,
+    policy_dir,
+    split_policy_name,
+)
 from solnav.pipeline.config import config_hash, to_dict
 from solnav.pipeline.episodes import Episode, episode_files, read_split
 from solnav.pipeline.errors import PipelineError
@@ -76,7 +85,8 @@ class EvalConfig:
     """RxR only; empty = all."""
     out: Path = field(default_factory=lambda: Path("out/demo/eval"))
     policies: list[str] = field(default_factory=lambda: ["checkpoint"])
-    """Any of checkpoint, oracle, random, forward; each gets its own directory and table row."""
+    """Any of checkpoint, oracle, random, forward, stop, and the checkpoint's closed-loop ablations
+    ``checkpoint:grids_swapped`` / ``checkpoint:grids_blank``; each gets its own directory and table row."""
     checkpoint: Path | None = None
     """A train output dir (policy ``checkpoint``)."""
     strategy: Literal["first", "chunk", "chain"] = "first"
@@ -111,8 +121,14 @@ class EvalConfig:
     """... and for these episode ids."""
     offline: Path | None = None
     """A convert output dir: also score the checkpoint teacher-forced on its samples of ``split``."""
+    donors: Path | None = None
+    """The corpus whose ``split`` samples ``checkpoint:grids_swapped`` takes grids from (None:
+    ``offline``)."""
     offline_prompts: Literal["auto", "stored", "frames"] = "auto"
     offline_limit: int = 0
+    reads_samples: int = 400
+    """With ``offline``: also the reading report on that many seeded samples of the corpus split (step-0
+    accuracy with each prompt part taken from another sample; 0: not measured)."""
     selection_episodes: Literal["exclude", "include"] = "exclude"
     """Episodes of ``split`` that picked the checkpoint (its ``train.selection`` held-out set, read from
     the checkpoint's metrics.json): left out of every policy's numbers, or ``include``d (optimistic)."""
@@ -125,8 +141,7 @@ class EvalConfig:
         if not self.policies:
             raise PipelineError("eval.policies: empty; name at least one of " + ", ".join(POLICIES))
         for p in self.policies:
-            if p not in POLICIES:
-                raise PipelineError(f"eval.policies: unknown policy {p!r} (known: {', '.join(POLICIES)})")
+            split_policy_name(p)
         if len(set(self.policies)) != len(self.policies):
             raise PipelineError(f"eval.policies: listed twice in {self.policies}")
         if self.limit < 0:
@@ -145,6 +160,7 @@ _SELECTION_KEYS = (
     "offline",
     "offline_prompts",
     "offline_limit",
+    "reads_samples",
     "selection_episodes",
 )
 
@@ -221,9 +237,9 @@ def _policy(job: _Job) -> Policy:
 def _cached_policy(cfg: EvalConfig, name: str, threads: int = 0) -> Policy:
     """A policy built once per process (a checkpoint loads its model once), shared by the driver and the
     inline executor's tasks."""
-    key = f"policy:{name}:{cfg.checkpoint}:{cfg.seed}:{cfg.forward_steps}:{cfg.random_probs}"
+    key = f"policy:{name}:{cfg.checkpoint}:{cfg.seed}:{cfg.forward_steps}:{cfg.random_probs}:{cfg.split}"
     if key not in _CACHE:
-        if name == "checkpoint" and threads > 0:
+        if name.startswith("checkpoint") and threads > 0:
             import torch
 
             torch.set_num_threads(threads)
@@ -233,8 +249,15 @@ def _cached_policy(cfg: EvalConfig, name: str, threads: int = 0) -> Policy:
             seed=cfg.seed,
             forward_steps=cfg.forward_steps,
             random_probs=tuple(cfg.random_probs),
+            donors=_donors(cfg),
+            split=cfg.split,
         )
     return _CACHE[key]
+
+
+def _donors(cfg: EvalConfig) -> Path | None:
+    """The corpus ``checkpoint:grids_swapped`` takes grids from."""
+    return cfg.donors if cfg.donors is not None else cfg.offline
 
 
 def close_cache() -> None:
@@ -405,8 +428,10 @@ def _job_config(cfg: EvalConfig, policy: str, prompt: PromptConfig, obs: Observi
         resolutions=list(obs.resolutions),
         color_table=obs.color_rules,
     )
-    if policy == "checkpoint":
+    if policy.startswith("checkpoint"):
         d["checkpoint"] = str(cfg.checkpoint)
+    if policy == "checkpoint:grids_swapped":
+        d["donors"] = str(_donors(cfg))
     return d
 
 
@@ -503,7 +528,14 @@ def _input_files(cfg: EvalConfig, policy: str, eps: list[Episode]) -> list[Path]
     roles = cfg.roles if cfg.dataset == "rxr" else ("guide",)
     files = [f for _, ep, gt in episode_files(cfg.dataset, cfg.episodes, cfg.split, roles) for f in (ep, gt)]
     files += [f for scene in sorted({e.scene_path for e in eps}) for f in scene_inputs(scene)]
-    if policy == "checkpoint" and cfg.checkpoint is not None:
+    donors = _donors(cfg)
+    if policy == "checkpoint:grids_swapped" and donors is not None:
+        files += (
+            [donors / "manifest.json"]
+            if (donors / "manifest.json").is_file()
+            else sorted(donors.glob("*/*.parquet"))
+        )
+    if policy.startswith("checkpoint") and cfg.checkpoint is not None:
         names = (
             "adapter_model.safetensors",
             "adapter_config.json",
@@ -537,7 +569,7 @@ class PolicyEval(BatchStage):
         self.excluded = len(exclude)
         jc = _job_config(cfg, policy, prompt, obs)
         prints = fingerprints(_input_files(cfg, policy, self.eps))
-        super().__init__(cfg.out / policy, jc, config_hash(jc), digest_of(prints), prints)
+        super().__init__(cfg.out / policy_dir(policy), jc, config_hash(jc), digest_of(prints), prints)
         self.job = _Job(cfg, policy, prompt, obs.sim, self.out, obs, threads)
         self.warnings: list[str] = []
         self.records: list[dict[str, Any]] = []
@@ -583,7 +615,7 @@ class PolicyEval(BatchStage):
             "skipped": len(skipped),
             "skip_reasons": _count(s["reason"] for s in skipped),
             "skipped_episodes": skipped,
-            "metrics": summarize(scored) if scored else None,
+            "metrics": summarize(scored, cfg.seed) if scored else None,
         }
         if records and not scored:
             summary["note"] = "no goals in this split (a test split): predictions written, no metrics"
@@ -591,7 +623,7 @@ class PolicyEval(BatchStage):
             summary["note"] = "no episode evaluated (see skipped_episodes)"
         elif not self.has_gt:
             summary["note"] = "no gt file: nDTW / SDTW not computed"
-        if policy == "checkpoint":
+        if policy.startswith("checkpoint"):
             summary["checkpoint"] = str(cfg.checkpoint)
         summary["spec_mismatches"] = list(self.obs.mismatches)
         summary["selection_excluded"] = self.excluded
@@ -650,6 +682,7 @@ def _absolute(cfg: EvalConfig) -> EvalConfig:
         checkpoint=a(cfg.checkpoint),
         color_table=a(cfg.color_table),
         offline=a(cfg.offline),
+        donors=a(cfg.donors),
     )
 
 
@@ -696,6 +729,23 @@ def resolve_observing(cfg: EvalConfig, checkpoint: CheckpointPolicy | None) -> t
     return Observing(sim, resolutions, rules, spec, tuple(mismatches)), prompt
 
 
+PAIRED_BASELINES = ("stop", "random")
+"""Baselines every other policy is compared with, episode by episode."""
+
+
+def paired_against_baselines(records: dict[str, list[dict[str, Any]]], seed: int = 0) -> dict[str, Any]:
+    """``{policy: {baseline: paired_difference}}`` for every policy against ``stop`` and ``random`` when
+    they ran on the same split: differences on the same episodes, with paired bootstrap intervals."""
+    out: dict[str, Any] = {}
+    for name, rows in records.items():
+        if name in PAIRED_BASELINES or name == "oracle":
+            continue
+        against = {b: paired_difference(rows, records[b], seed) for b in PAIRED_BASELINES if b in records}
+        if against:
+            out[name] = against
+    return out
+
+
 def max_steps_warnings(cfg: EvalConfig) -> list[str]:
     """A warning when ``max_steps`` is below the longest gt path of the split: those episodes cannot be
     completed even by the expert (the oracle's SR drops, a checkpoint's too, silently otherwise)."""
@@ -715,9 +765,27 @@ def max_steps_warnings(cfg: EvalConfig) -> list[str]:
     ]
 
 
+def _check_donors(cfg: EvalConfig) -> None:
+    """``checkpoint:grids_swapped`` needs a corpus with samples and frames of the split: checked before
+    anything is evaluated (a missing one is a config fault, never a per-episode skip)."""
+    if "checkpoint:grids_swapped" not in cfg.policies:
+        return
+    from solnav.pipeline.corpus import Corpus
+
+    donors = _donors(cfg)
+    if donors is None:
+        raise PipelineError(
+            "eval.policies: 'checkpoint:grids_swapped' needs a corpus to take grids from "
+            "(set eval.offline or eval.donors)"
+        )
+    corpus = Corpus.open(donors)
+    if cfg.split not in corpus.splits or not corpus.frame_files(cfg.split):
+        raise PipelineError(f"eval.donors: {donors} has no samples and frames of split {cfg.split!r}")
+
+
 def _checkpoint(cfg: EvalConfig) -> CheckpointPolicy | None:
     """The trained policy, loaded once in this process (workers load their own)."""
-    if "checkpoint" not in cfg.policies:
+    if not any(p.startswith("checkpoint") for p in cfg.policies):
         return None
     cp = _cached_policy(cfg, "checkpoint")
     assert isinstance(cp, CheckpointPolicy)
@@ -741,6 +809,7 @@ def run(
     if not cfg.scenes.is_dir():
         raise PipelineError(f"eval.scenes: {cfg.scenes}: not a directory")
     cp = _checkpoint(cfg)
+    _check_donors(cfg)
     obs, prompt = resolve_observing(cfg, cp)
     exclude, selection_warnings = selection_holdout(cfg)
     warnings = max_steps_warnings(cfg) + selection_warnings
@@ -753,7 +822,7 @@ def run(
                 cfg, policy, prompt, obs, progress=progress, jobs=jobs, executor=executor, address=address,
                 warnings=warnings, exclude=exclude,
             )  # fmt: skip
-        if cfg.offline is not None and cp is not None:
+        if cfg.offline is not None and cp is not None and "checkpoint" in summaries:
             from solnav.eval.offline import offline_scores
 
             scores = offline_scores(
@@ -764,10 +833,25 @@ def run(
                 limit=cfg.offline_limit,
                 allow=cfg.allow_spec_mismatch,
             )
+            if cfg.reads_samples:
+                from solnav.pipeline.corpus import Corpus
+
+                scores["reads"] = cp.trained.reads(
+                    Corpus.open(cfg.offline), cfg.split, limit=cfg.reads_samples, seed=cfg.seed,
+                    allow=cfg.allow_spec_mismatch, include_selection=cfg.selection_episodes == "include",
+                )  # fmt: skip
             write_json_atomic(cfg.out / "checkpoint" / "offline.json", scores)
             summaries["checkpoint"]["offline"] = scores
+        paired = paired_against_baselines(records, cfg.seed)
         table = metrics_table({p: s["metrics"] or {} for p, s in summaries.items()})
         table += "\n" + behaviour_table({p: s["behaviour"] for p, s in summaries.items()})
+        if paired:
+            table += "\n" + paired_table(paired)
+        if "checkpoint" in summaries and "reads" in (summaries["checkpoint"].get("offline") or {}):
+            from solnav.train.reads import reading_table
+
+            table += "\nwhat the checkpoint reads (teacher-forced):\n\n"
+            table += reading_table(summaries["checkpoint"]["offline"]["reads"])
         header = f"{cfg.dataset} {cfg.split}, strategy {cfg.strategy}, dtw {cfg.dtw}\n\n"
         write_text_atomic(cfg.out / "metrics.md", header + table)
         draw_overview(
@@ -782,6 +866,7 @@ def run(
             "selection_excluded": sorted(exclude),
             "spec_mismatches": list(obs.mismatches),
             "policies": {p: _finite(s) for p, s in summaries.items()},
+            "paired": _finite(paired),
             "table": table,
         }
         write_json_atomic(cfg.out / "summary.json", {k: v for k, v in result.items() if k != "out"})

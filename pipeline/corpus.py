@@ -38,10 +38,14 @@ from solnav.pipeline.obs.grids import Frame, Grid
 from solnav.pipeline.obs.noise import NoiseConfig, apply_noise
 from solnav.pipeline.obs.prompt import (
     PromptConfig,
+    PromptInputs,
+    PromptTemplate,
     action_steps,
     frame_steps,
     prompt_config_from_dict,
-    render_prompt,
+    prompt_inputs,
+    prompt_template,
+    render_inputs,
     shown_frames,
 )
 from solnav.pipeline.shards import (
@@ -363,6 +367,28 @@ class Corpus:
             return stored
         return self.render(row, cfg, store)
 
+    def inputs(
+        self,
+        row: dict[str, Any],
+        cfg: PromptConfig,
+        store: FrameStore | None = None,
+        *,
+        instruction: str | None = None,
+        noise: tuple[NoiseConfig, int] | None | bool = True,
+    ) -> PromptInputs:
+        """What a sample's prompt shows: the frames ``cfg`` shows at the row's step, the actions before
+        it, the row's instruction (or ``instruction``) and noise (the row's recorded noise when ``noise``
+        is True, none when False or None, else the given ``(config, seed)``)."""
+        store = store or self.frames(cfg.resolutions(), [_split_of(row)])
+        key, step = row["frames_key"], int(row["step"])
+        frames = [store.frame(key, s) for s in frame_steps(step, cfg)]
+        drawn = row_noise(row, str(self.root)) if noise is True else (noise or None)
+        if drawn is not None:
+            frames = apply_noise(shown_frames(frames, cfg), drawn[0], drawn[1])
+        actions = store.actions(key, action_steps(step, cfg)) if cfg.prev_actions else None
+        text = row["instruction"] if instruction is None else instruction
+        return prompt_inputs(frames, text, cfg, actions)
+
     def render(
         self,
         row: dict[str, Any],
@@ -372,18 +398,15 @@ class Corpus:
         instruction: str | None = None,
         noise: tuple[NoiseConfig, int] | None | bool = True,
     ) -> str:
-        """Render a sample's prompt from the frames: the frames ``cfg`` shows at the row's step, the
-        actions before it, the row's instruction (or ``instruction``) and noise (the row's recorded
-        noise when ``noise`` is True, none when False or None, else the given ``(config, seed)``)."""
-        store = store or self.frames(cfg.resolutions(), [_split_of(row)])
-        key, step = row["frames_key"], int(row["step"])
-        frames = [store.frame(key, s) for s in frame_steps(step, cfg)]
-        drawn = row_noise(row, str(self.root)) if noise is True else (noise or None)
-        if drawn is not None:
-            frames = apply_noise(shown_frames(frames, cfg), drawn[0], drawn[1])
-        actions = store.actions(key, action_steps(step, cfg)) if cfg.prev_actions else None
-        text = row["instruction"] if instruction is None else instruction
-        return render_prompt(frames, text, cfg, actions)
+        """Render a sample's prompt from the frames (:meth:`inputs`)."""
+        return render_inputs(self.inputs(row, cfg, store, instruction=instruction, noise=noise), cfg)
+
+    def template(
+        self, row: dict[str, Any], cfg: PromptConfig, store: FrameStore | None = None
+    ) -> PromptTemplate:
+        """The row's clean prompt with a hole for the instruction (shared by its paraphrases)."""
+        inputs = self.inputs(row, cfg, store, noise=False)
+        return prompt_template(list(inputs.frames), cfg, inputs.actions)
 
 
 def _split_of(row: dict[str, Any]) -> str:

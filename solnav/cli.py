@@ -13,6 +13,7 @@ from typing import Any
 import typer
 
 from solnav.pipeline.errors import PipelineError
+from solnav.pipeline.obs.prompt import prompt_styles
 
 app = typer.Typer(help="SOL-Nav structured observation language pipeline.", no_args_is_help=True)
 run_app = typer.Typer(
@@ -54,7 +55,6 @@ def manifest_help(stage: str) -> str:
     return f"Job manifest (TOML) with {article} \\[{stage}] table."
 
 
-STYLES = ("paper", "solnav_code", "compact")
 ACTIONS = ("gt", "rederive")
 
 
@@ -272,6 +272,12 @@ def demo(
     two_storey: int = typer.Option(
         0, "--two-storey", help="How many of the houses have two floors and a staircase (paths take it)."
     ),
+    unseen_scenes: int = typer.Option(
+        0, "--unseen-scenes", help="More houses whose paths are all val_unseen (no more training data)."
+    ),
+    val_seen_paths: int = typer.Option(
+        0, "--val-seen-paths", help="More paths per seen house, all val_seen (no more training data)."
+    ),
     as_json: bool = typer.Option(False, "--json"),
 ) -> None:
     """Write synthetic MP3D-format houses and R2R-CE (or RxR-CE) format episodes."""
@@ -280,8 +286,16 @@ def demo(
     _emit(
         _guard(
             lambda: generate(
-                out, scenes, episodes_per_scene, seed, fmt, progress=not as_json, two_storey=two_storey
-            )
+                out,
+                scenes,
+                episodes_per_scene,
+                seed,
+                fmt,
+                progress=not as_json,
+                two_storey=two_storey,
+                unseen_scenes=unseen_scenes,
+                val_seen_paths=val_seen_paths,
+            )  # fmt: skip
         ),
         as_json,
     )
@@ -297,7 +311,7 @@ def prompt(
     style: str | None = typer.Option(
         None,
         "--style",
-        metavar="paper|solnav_code|compact",
+        metavar="|".join(prompt_styles()),
         help="Prompt style (default: the file's config.style, else paper).",
     ),
 ) -> None:
@@ -305,7 +319,7 @@ def prompt(
     from solnav.pipeline.obs.prompt import prompt_from_json
 
     def go() -> str:
-        _choice("--style", style, STYLES)
+        _choice("--style", style, prompt_styles())
         return prompt_from_json(file, style)
 
     sys.stdout.write(_guard(go))
@@ -369,10 +383,19 @@ def predict(
         [], "--allow-mismatch", help="An observation spec key allowed to differ (repeatable; recorded)."
     ),
     batch_size: int = typer.Option(16, "--batch-size"),
+    reads: bool = typer.Option(
+        True,
+        "--reads/--no-reads",
+        help="Also score with each prompt part taken from another sample (what the policy reads).",
+    ),
+    reads_limit: int = typer.Option(400, "--reads-limit", help="Seeded samples for the reading report."),
+    seed: int = typer.Option(0, "--seed", help="Seed of the reading report's samples and donors."),
     as_json: bool = typer.Option(False, "--json", help="Print the scores as JSON only."),
 ) -> None:
     """Teacher-forced scores of a checkpoint on a corpus split (step-0 and per-head accuracy, chunk
-    exact match, the majority baseline), with the checkpoint's observation spec."""
+    exact match, the majority baseline), with the checkpoint's observation spec, and what it reads: the
+    step-0 accuracy with each prompt part replaced by another sample's (the trajectories that selected
+    the checkpoint left out)."""
 
     def score() -> dict[str, Any]:
         from solnav.pipeline.corpus import Corpus
@@ -385,8 +408,13 @@ def predict(
         reader = Corpus.open(corpus)
         if split not in reader.splits:
             raise PipelineError(f"{corpus}: --split {split!r} is not among the corpus splits {reader.splits}")
+        if reads_limit < 0:
+            raise PipelineError(f"--reads-limit: expected >= 0, got {reads_limit}")
         policy = Policy.from_pretrained(checkpoint)
-        return policy.score(reader, split, limit=limit, batch_size=batch_size, allow=allow)
+        report = policy.score(reader, split, limit=limit, batch_size=batch_size, allow=allow)
+        if reads:
+            report["reads"] = policy.reads(reader, split, limit=reads_limit, seed=seed, allow=allow)
+        return report
 
     report = _guard(score)
     if as_json:
@@ -398,6 +426,12 @@ def predict(
     brief["majority_step0_accuracy"] = base.get("step0_accuracy")
     brief["majority_chunk_exact_match"] = base.get("chunk_exact_match")
     brief["spec_mismatches_allowed"] = report["spec_mismatches_allowed"]
+    if "reads" in report:
+        from solnav.train.reads import reading_table
+
+        r = report["reads"]
+        brief["reads_samples"] = r["samples"]
+        brief["table"] = "what it reads:\n" + reading_table(r)
     _emit(brief, False)
 
 

@@ -42,7 +42,7 @@ from solnav.pipeline.datacard import languages, schema_section, sources_section,
 from solnav.pipeline.errors import PipelineError
 from solnav.pipeline.hashing import digest_of, fingerprints
 from solnav.pipeline.obs.noise import NoiseConfig
-from solnav.pipeline.obs.prompt import PromptConfig
+from solnav.pipeline.obs.prompt import PromptConfig, PromptTemplate
 from solnav.pipeline.portable import portable_name, public
 from solnav.pipeline.shards import (
     CARD_LICENSE,
@@ -92,7 +92,6 @@ AUGMENTED_SAMPLES_SCHEMA = pa.schema(
 """samples/ written by augment: the convert schema plus the four provenance columns."""
 
 _SHARD_NAME = re.compile(r"^(?P<split>.+)-(?P<index>\d{5})-of-(?P<count>\d{5})\.parquet$")
-_SENTINEL = "\x00instruction\x00"
 
 
 def _default_cache() -> Path:
@@ -234,12 +233,12 @@ class _Deriver:
         self.noise_text = json.dumps(to_dict(cfg.noise), sort_keys=True)
         self.verified = False
 
-    def _template(self, row: dict[str, Any]) -> str:
+    def _template(self, row: dict[str, Any]) -> PromptTemplate:
         """The row's clean prompt with a placeholder for the instruction (shared by its paraphrases)."""
         if self.store is None:
             raise _RowProblem("no_frames", "the input has no frames shards")
         try:
-            return self.corpus.render(row, self.prompt_cfg, self.store, instruction=_SENTINEL, noise=False)
+            return self.corpus.template(row, self.prompt_cfg, self.store)
         except PipelineError as exc:
             raise _RowProblem("no_frames", str(exc)) from None
 
@@ -274,7 +273,7 @@ class _Deriver:
                     )
                 return out
         if verify and template is not None:
-            if template.replace(_SENTINEL, row["instruction"]) != row["prompt"]:
+            if template.fill(row["instruction"]) != row["prompt"]:
                 raise PipelineError(
                     f"{path}: sample {row['sample_id']}: field 'prompt': re-rendering it from frames with "
                     f"prompt config {to_dict(self.prompt_cfg)} gives a different text; set augment.prompt "
@@ -282,7 +281,7 @@ class _Deriver:
                 )
             self.verified = True
         if template is not None and missing:
-            base["prompt"] = template.replace(_SENTINEL, row["instruction"])
+            base["prompt"] = template.fill(row["instruction"])
         clean = [base]
         for k, text in enumerate(variants, start=1):
             clean.append(
@@ -292,7 +291,7 @@ class _Deriver:
                     "instruction_id": f"{row['instruction_id']}#p{k}",
                     "instruction": text,
                     "instruction_source": self.source,
-                    "prompt": template.replace(_SENTINEL, text) if template is not None else None,
+                    "prompt": template.fill(text) if template is not None else None,
                 }
             )
         counts.paraphrased += len(clean) - 1

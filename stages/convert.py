@@ -30,7 +30,13 @@ from solnav.pipeline.episodes import Episode, Skipped, read_split
 from solnav.pipeline.errors import PipelineError
 from solnav.pipeline.hashing import digest_of, fingerprints
 from solnav.pipeline.obs.actions import Action, action_chunk
-from solnav.pipeline.obs.prompt import PromptConfig, frame_steps, previous_actions, render_prompt
+from solnav.pipeline.obs.prompt import (
+    PromptConfig,
+    PromptTemplate,
+    frame_steps,
+    previous_actions,
+    prompt_template,
+)
 from solnav.pipeline.portable import portable_name, public
 from solnav.pipeline.recorded import LeRobotConfig, play_back, read_lerobot_split
 from solnav.pipeline.report import console
@@ -437,23 +443,17 @@ def _frames_table(traj: Trajectory, rep: Replay, cfg: ConvertConfig, schema: pa.
     return pa.table(cols).cast(schema)
 
 
-_SENTINEL = "\x00instruction\x00"
-
-
 def _samples_table(traj: Trajectory, rep: Replay, cfg: ConvertConfig) -> tuple[pa.Table, float]:
     """One row per (instruction, step); the observation part of a prompt is rendered once per step and
     shared by the instructions on this trajectory (the instruction is substituted verbatim)."""
     t0 = time.perf_counter()
     n = len(rep.frames)
     steps = [frame_steps(t, cfg.prompt) for t in range(n)]
-    templates: list[str | None] = [None] * n
+    templates: list[PromptTemplate | None] = [None] * n
     if cfg.write_prompt:
         templates = [
-            render_prompt(
-                [rep.frames[s] for s in fs],
-                _SENTINEL,
-                cfg.prompt,
-                previous_actions(rep.actions, t, cfg.prompt),
+            prompt_template(
+                [rep.frames[s] for s in fs], cfg.prompt, previous_actions(rep.actions, t, cfg.prompt)
             )
             for t, fs in enumerate(steps)
         ]
@@ -468,7 +468,7 @@ def _samples_table(traj: Trajectory, rep: Replay, cfg: ConvertConfig) -> tuple[p
             cols["language"].append(ep.language)
             cols["instruction"].append(ep.instruction)
             tpl = templates[t]
-            cols["prompt"].append(tpl.replace(_SENTINEL, ep.instruction) if tpl is not None else None)
+            cols["prompt"].append(tpl.fill(ep.instruction) if tpl is not None else None)
     rows = len(cols["sample_id"])
     e = len(traj.episodes)
     table = pa.table(

@@ -73,12 +73,11 @@ def test_config_checks_name_the_key(tmp_path: Path) -> None:
     assert cfg.sim.camera.width == 256 and cfg.sim.actions.turn_deg == 15.0  # preset applied
 
 
-@pytest.mark.parametrize("style", ["paper", "solnav_code", "compact"])
+@pytest.mark.parametrize("style", ["paper", "solnav_code", "compact", "lean"])
 def test_shared_prompt_template_equals_direct_rendering(style: str) -> None:
-    """Convert renders a step's observation text once and substitutes each instruction into it."""
+    """Convert renders a step's observation text once and fills each instruction into it."""
     from solnav.pipeline.obs.grids import Grid
-    from solnav.pipeline.obs.prompt import PromptConfig, frame_steps, render_prompt
-    from solnav.stages.convert import _SENTINEL
+    from solnav.pipeline.obs.prompt import PromptConfig, frame_steps, prompt_template, render_prompt
 
     rng = np.random.default_rng(0)
     names = np.array(["wall", "floor", "door"], dtype=object)
@@ -91,6 +90,6 @@ def test_shared_prompt_template_equals_direct_rendering(style: str) -> None:
     cfg = PromptConfig(style=style)
     for t in range(5):
         seq = [frames[s] for s in frame_steps(t, cfg)]
-        tpl = render_prompt(seq, _SENTINEL, cfg)
-        for text in ("Go to the kitchen.", "  odd   spacing \\n and $pecial {chars}"):
-            assert tpl.replace(_SENTINEL, text) == render_prompt(seq, text, cfg)
+        tpl = prompt_template(seq, cfg)
+        for text in ("Go to the kitchen.", "  odd   spacing \\n and $pecial {chars}", "\x00instruction\x00"):
+            assert tpl.fill(text) == render_prompt(seq, text, cfg)

@@ -86,3 +86,51 @@ def test_latency_bench_reports_every_part(checkpoint: Path) -> None:
         assert m[key] is not None and m[key] > 0, key
     assert m["render_full_640"] > m["render_full"]  # 4.7x the pixels
     assert "model forward" in r["table"]
+
+
+@pytest.mark.slow
+def test_closed_loop_ablations_paired_differences_and_what_it_reads(
+    demo_root: Path, demo_convert: Path, checkpoint: Path, tmp_path: Path
+) -> None:
+    policies = '["checkpoint", "checkpoint:grids_swapped", "checkpoint:grids_blank", "stop", "random"]'
+    cfg = cfg_for(
+        demo_root, tmp_path / "e", checkpoint, f"eval.policies={policies}", f'eval.offline="{demo_convert}"',
+        "eval.offline_limit=20", "eval.reads_samples=30", 'eval.strategy="chain"',
+    )  # fmt: skip
+    res = eval_run.run(cfg, progress=False)
+    pol = res["policies"]
+    for name in ("checkpoint:grids_swapped", "checkpoint:grids_blank"):
+        assert pol[name]["metrics"]["episodes"] == 2 and pol[name]["checkpoint"] == str(checkpoint)
+        assert (tmp_path / "e" / name.replace(":", "-") / "episodes.parquet").is_file()
+    # the same episodes, paired against both baselines, every policy but the baselines themselves
+    assert set(res["paired"]) == {"checkpoint", "checkpoint:grids_swapped", "checkpoint:grids_blank"}
+    d = res["paired"]["checkpoint"]["stop"]
+    assert d["episodes"] == 2 and set(d) >= {"success", "ne", "spl", "ndtw"}
+    stop = {r["episode_id"]: r["ne"] for r in _records(tmp_path / "e" / "stop")}
+    mine = {r["episode_id"]: r["ne"] for r in _records(tmp_path / "e" / "checkpoint")}
+    assert d["ne"]["mean"] == pytest.approx(sum(mine[k] - stop[k] for k in stop) / 2)
+    ci = pol["checkpoint"]["metrics"]["ci95"]
+    assert 0.0 <= ci["success"][0] <= pol["checkpoint"]["metrics"]["success"] <= ci["success"][1] <= 1.0
+    assert ci["ne"][0] <= pol["checkpoint"]["metrics"]["ne"] <= ci["ne"][1]
+    assert "dSR [95% CI]" in res["table"] and "| checkpoint:grids_swapped | stop | 2 |" in res["table"]
+    reads = pol["checkpoint"]["offline"]["reads"]
+    assert (
+        reads["samples"] == 30 and "grids" in reads["parts"] and "what the checkpoint reads" in res["table"]
+    )
+    summary = json.loads((tmp_path / "e" / "summary.json").read_text())
+    assert summary["paired"]["checkpoint"]["random"]["episodes"] == 2
+
+
+def _records(policy_dir: Path) -> list[dict[str, Any]]:
+    return [json.loads(f.read_text()) for f in sorted((policy_dir / "episodes").glob("*.json"))]
+
+
+def test_grids_swapped_without_a_donor_corpus_is_a_config_error(
+    demo_root: Path, checkpoint: Path, tmp_path: Path
+) -> None:
+    cfg = cfg_for(demo_root, tmp_path / "e", checkpoint, 'eval.policies=["checkpoint:grids_swapped"]')
+    with pytest.raises(PipelineError, match="needs a corpus to take grids from"):
+        eval_run.run(cfg, progress=False)
+    assert not (tmp_path / "e").exists()
+    with pytest.raises(PipelineError, match="unknown policy 'checkpoint:colour'"):
+        cfg_for(demo_root, tmp_path / "e", checkpoint, 'eval.policies=["checkpoint:colour"]')

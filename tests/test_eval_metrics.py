@@ -134,3 +134,37 @@ def test_spl_uses_the_episodes_own_geodesic_distance_when_given() -> None:
     theirs = episode_metrics(pos, dist, True, None, d0=1.0)
     assert ours["d0_source"] == "simulator" and ours["d0"] == 2.5 and ours["spl"] == 1.0
     assert theirs["d0_source"] == "episode" and theirs["spl"] == 0.5  # d0 / max(d0, PL) = 1 / 2
+
+
+def test_wilson_interval_covers_the_rate_and_stays_in_bounds() -> None:
+    from solnav.eval.metrics import wilson
+
+    lo, hi = wilson(5, 21)
+    assert lo < 5 / 21 < hi and (round(lo, 4), round(hi, 4)) == (0.1063, 0.4509)  # by hand: 0.2786 -+ 0.1723
+    assert wilson(0, 10)[0] == 0.0 and wilson(0, 10)[1] > 0.2 and wilson(10, 10)[1] == 1.0
+    assert wilson(0, 0) is None
+
+
+def test_bootstrap_and_paired_differences_are_seeded_and_paired() -> None:
+    from solnav.eval.metrics import bootstrap_mean, paired_difference
+
+    vals = [1.0, 2.0, 3.0, 4.0, 10.0]
+    lo, hi = bootstrap_mean(vals, seed=0)
+    assert lo < 4.0 < hi and bootstrap_mean(vals, seed=0) == [lo, hi]
+    assert bootstrap_mean([float("inf"), 2.0]) == [2.0, 2.0]  # unreachable episodes are left out, like NE
+    base = [{"episode_id": str(i), "ne": 5.0 + i, "success": 0.0, "oracle_success": 0.0, "spl": 0.0,
+             "path_length": 0.0, "ndtw": 0.2, "sdtw": 0.0} for i in range(6)]  # fmt: skip
+    mine = [{**r, "ne": r["ne"] - 1.5, "success": 1.0} for r in base][:5]
+    d = paired_difference(mine, base)
+    assert d["episodes"] == 5 and d["ne"]["mean"] == pytest.approx(-1.5) and d["ne"]["ci95"] == [-1.5, -1.5]
+    assert d["success"]["mean"] == 1.0 and d["ndtw"]["mean"] == 0.0
+
+
+def test_summary_intervals_and_table_cells() -> None:
+    rows = [
+        episode_metrics(line([0.0, 1.0]), [4.0, d], d < 3.0, line([0.0, 1.0])) for d in (1.0, 2.0, 5.0, 6.0)
+    ]
+    s = summarize(rows)
+    assert s["ci95"]["success"] == pytest.approx([0.15, 0.85], abs=0.01)
+    text = metrics_table({"p": s})
+    assert "50.0 [15.0, 85.0]" in text and "3.50 [" in text

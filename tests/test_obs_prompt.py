@@ -15,13 +15,26 @@ from typer.testing import CliRunner
 
 from solnav.cli import app
 from solnav.pipeline.errors import PipelineError
+from solnav.pipeline.obs import prompt as prompt_module
 from solnav.pipeline.obs.grids import Grid, frame_from_json
 from solnav.pipeline.obs.prompt import (
     PromptConfig,
+    PromptStyle,
+    Segment,
     frame_steps,
+    history_spans,
     previous_actions,
     prompt_from_json,
+    prompt_inputs,
+    prompt_parts,
+    prompt_styles,
+    prompt_template,
+    register_style,
+    render_inputs,
     render_prompt,
+    render_segments,
+    replace_part,
+    style_of,
 )
 
 LISTING = Path(__file__).parent / "data" / "paper_example_prompt.txt"
@@ -301,3 +314,134 @@ def test_render_parse_round_trip(tmp_path_factory, case, instruction) -> None:
     path = tmp_path_factory.mktemp("rt") / "p.json"
     path.write_text(json.dumps(doc), encoding="utf-8")
     assert prompt_from_json(path, cfg.style) == text
+
+
+# --- the style registry, templates, spans and parts ------------------------------------------------
+
+
+class _ListStyle(PromptStyle):
+    """A style a user might add: one line per block, newest last, instruction at the end."""
+
+    name = "test_lines"
+
+    def block_header(self, age: int, kind: str, n: int, cfg: PromptConfig) -> str:
+        return f"@{age}: "
+
+    def block_lines(self, n: int, cfg: PromptConfig) -> int:
+        return 1
+
+    def block(self, age: int, kind: str, grid: Grid, cfg: PromptConfig) -> str:
+        cells = [c for r in self.rows(grid, cfg) for c in r]
+        return self.block_header(age, kind, grid.n, cfg) + " ".join(cells) + "\n"
+
+    def cell(self, d: float, s: str, c: str, i: int, j: int, cfg: PromptConfig) -> str:
+        return f"{d:.1f}/{s}"
+
+    def compose(self, blocks, actions, instruction):
+        return [*blocks, *([actions] if actions else []), Segment("text", "> "), instruction]
+
+    def detect(self, text: str) -> bool:
+        return text.startswith("@")
+
+
+def _frames(k: int) -> list[dict[int, Grid]]:
+    sems = ("wall", "door", "floor", "chair", "bed", "sofa", "sink", "table")
+    return [{n: _grid(n, sem=sems[i % len(sems)], d=float(i + 1)) for n in (6, 4, 2)} for i in range(k)]
+
+
+def test_a_registered_style_renders_truncates_and_templates_everywhere(paper_json: Path) -> None:
+    register_style(_ListStyle())
+    try:
+        assert "test_lines" in prompt_styles()
+        cfg = PromptConfig(style="test_lines", n_long=2, n_short=1, current=2, short=2, long=2)
+        frames = _frames(4)
+        text = render_prompt(frames, "go left", cfg)
+        assert text.splitlines()[0].startswith("@-3: 1.0/wall") and text.endswith("> go left")
+        assert style_of(text) == "test_lines"
+        assert [(age, text[s:e]) for age, s, e in history_spans(text, cfg)][0] == (
+            3,
+            text.splitlines()[0] + "\n",
+        )
+        assert [a for a, _, _ in history_spans(text, cfg)] == [3, 2, 1]
+        assert prompt_template(frames, cfg).fill("go left") == text
+        result = CliRunner().invoke(app, ["prompt", str(paper_json), "--style", "test_lines"])
+        assert result.exit_code == 0 and result.stdout.startswith("@-18: ") and "> Go around" in result.stdout
+    finally:
+        prompt_module._STYLES.pop("test_lines")
+
+
+@pytest.mark.parametrize("style", ["paper", "solnav_code", "compact", "lean"])
+def test_spans_and_templates_agree_with_the_segments_of_every_shipped_style(style: str) -> None:
+    cfg = PromptConfig(style=style, n_long=3, n_short=2, prev_actions=2)
+    frames, actions = _frames(6), [3, 1, 2]
+    inputs = prompt_inputs(frames, "turn left, stop", cfg, actions)
+    segments = render_segments(inputs, cfg)
+    text = "".join(s.text for s in segments)
+    assert text == render_prompt(frames, "turn left, stop", cfg, actions)
+    blocks = {s.age: s.text for s in segments if s.kind == "block"}
+    spans = history_spans(text, cfg)
+    assert [a for a, _, _ in spans] == [5, 4, 3, 2, 1]
+    assert all(text[s:e] == blocks[-a] for a, s, e in spans)
+    assert prompt_template(frames, cfg, actions).fill("turn left, stop") == text
+    assert style_of(text) == style
+    cut = text[: spans[0][1]] + text[spans[0][2] :]  # truncation's first drop
+    assert [a for a, _, _ in history_spans(cut, cfg)] == [4, 3, 2, 1]
+
+
+def test_lean_style_writes_one_line_per_field() -> None:
+    cfg = PromptConfig(style="lean", n_long=0, n_short=1, current=2, short=2, depth_format="decimetres")
+    frames = [{2: _grid(2, "wall", "gray", 1.0)}, {2: _grid(2, "chest_of_drawers", "light_gray", 2.34)}]
+    assert render_prompt(frames, "go", cfg, []).splitlines() == [
+        "task: go",
+        "t0 semantic: chest of drawers chest of drawers / chest of drawers chest of drawers",
+        "t0 depth: 23 23 / 23 23",
+        "t0 color: light gray light gray / light gray light gray",
+        "t-1 semantic: wall wall / wall wall",
+        "t-1 depth: 10 10 / 10 10",
+        "t-1 color: gray gray / gray gray",
+    ]
+
+
+def test_depth_in_decimetres_is_one_whole_number_per_cell() -> None:
+    frames = [{2: Grid(np.array([[2.31, 0.0], [10.06, 0.04]], np.float32), np.full((2, 2), "wall", object),
+                       np.full((2, 2), "gray", object))}]  # fmt: skip
+    cfg = PromptConfig(style="compact", history=False, current=2, depth_format="decimetres", color=False)
+    assert render_prompt(frames, "go", cfg).splitlines()[1] == "t0 2x2: 23 wall, 0 wall | 101 wall, 0 wall"
+    paper = PromptConfig(history=False, current=2, depth_format="decimetres")
+    assert "[0,0]: depth=23, semantic=wall" in render_prompt(frames, "go", paper)
+    with pytest.raises(PipelineError, match="depth_format"):
+        PromptConfig(depth_format="feet")
+
+
+def test_prompt_parts_follow_the_layout() -> None:
+    assert prompt_parts(PromptConfig()) == [
+        "grids", "grids.long", "grids.short", "grids.current", "depth", "semantic", "color", "instruction",
+    ]  # fmt: skip
+    demo = PromptConfig(style="compact", current=2, short=2, n_short=2, n_long=0, color=False, prev_actions=3)
+    assert prompt_parts(demo) == ["grids", "grids.short", "grids.current", "depth", "semantic", "instruction",
+                                  "prev_actions"]  # fmt: skip
+
+
+def test_replacing_a_part_changes_that_part_and_nothing_else() -> None:
+    cfg = PromptConfig(style="compact", n_long=1, n_short=1, current=4, short=2, long=2, prev_actions=2)
+    mine = prompt_inputs(_frames(3), "go to the kitchen", cfg, [3, 3])
+    theirs = prompt_inputs(_frames(8)[5:], "stop by the bed", cfg, [1, 2])
+    base = render_inputs(mine, cfg).splitlines()
+    donor = render_inputs(theirs, cfg).splitlines()
+    # lines: task, t0 (current), t-1 (short), t-2 (long), previous actions
+    for part, changed in {
+        "grids": {1, 2, 3}, "grids.current": {1}, "grids.short": {2}, "grids.long": {3}, "instruction": {0},
+        "prev_actions": {4},
+    }.items():  # fmt: skip
+        got = render_inputs(replace_part(mine, part, cfg, theirs), cfg).splitlines()
+        assert {i for i, (a, b) in enumerate(zip(base, got)) if a != b} == changed, part
+        assert all(got[i] == donor[i] for i in changed), part
+    depth = render_inputs(replace_part(mine, "depth", cfg, theirs), cfg).splitlines()[1]
+    assert depth.startswith("t0 4x4: 8.0 floor gray, 8.0 floor gray")  # their depth, my labels
+    blank = render_inputs(replace_part(mine, "grids", cfg), cfg).splitlines()
+    assert blank[1] == "t0 4x4: " + " | ".join([", ".join(["0.0 [MASK] [MASK]"] * 4)] * 4)
+    assert render_inputs(replace_part(mine, "prev_actions", cfg), cfg).endswith(
+        "previous actions: none, none\n"
+    )
+    with pytest.raises(PipelineError, match="prompt part 'color' is not one of"):
+        replace_part(mine, "color", PromptConfig(style="compact", color=False, n_long=1, n_short=1), theirs)

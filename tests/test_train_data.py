@@ -13,12 +13,11 @@ import pytest
 
 from solnav.pipeline.corpus import Corpus
 from solnav.pipeline.errors import PipelineError
-from solnav.pipeline.obs.prompt import PromptConfig, action_steps
+from solnav.pipeline.obs.prompt import PromptConfig, action_steps, history_spans
 from solnav.train.data import (
     PromptDataset,
     PromptEncoder,
     TruncationStats,
-    history_blocks,
     labels_of,
     load_samples,
 )
@@ -39,9 +38,9 @@ def corpus(tmp_path_factory):
     return write_corpus(tmp_path_factory.mktemp("corpus"))
 
 
-def test_history_blocks_of_the_paper_prompt_oldest_first():
+def test_history_spans_of_the_paper_prompt_oldest_first():
     text = PAPER.read_text(encoding="utf-8")
-    blocks = history_blocks(text)
+    blocks = history_spans(text, PromptConfig())
     assert [b[0] for b in blocks] == list(range(18, 0, -1))
     assert text[blocks[0][1] :].startswith("[Time Step -18] Long Observation Grid:")
     assert text[blocks[-1][1] :].startswith("[Time Step -1] Short Observation Grid:")
@@ -52,7 +51,7 @@ def test_truncation_drops_oldest_history_and_keeps_instruction_and_current_grid(
     text = PAPER.read_text(encoding="utf-8")
     full = len(tokenizer(text)["input_ids"])
     stats = TruncationStats()
-    enc = PromptEncoder(tokenizer, full - 200)
+    enc = PromptEncoder(tokenizer, full - 200, PromptConfig())
     ids, dropped = enc.encode(text, "s0", stats)
     assert len(ids) <= full - 200 and dropped >= 1
     kept = tokenizer.decode(ids, skip_special_tokens=True)
@@ -62,7 +61,7 @@ def test_truncation_drops_oldest_history_and_keeps_instruction_and_current_grid(
     assert labels == list(range(18 - dropped, 0, -1))  # the youngest blocks survive, in order
     assert stats.truncated == 1 and stats.blocks_dropped == dropped and stats.tokens_before == [full]
     # a prompt that fits is left alone
-    ids2, dropped2 = PromptEncoder(tokenizer, full).encode(text)
+    ids2, dropped2 = PromptEncoder(tokenizer, full, PromptConfig()).encode(text)
     assert dropped2 == 0 and len(ids2) == full
 
 
@@ -75,10 +74,10 @@ def test_truncation_of_compact_style_and_the_impossible_case(tokenizer):
 
     frames = [{n: _grid(rng, n, "door") for n in (6, 4, 2)} for _ in range(7)]
     text = render_prompt(frames, "turn left at the sofa", cfg)
-    ages = [b[0] for b in history_blocks(text)]
+    ages = [b[0] for b in history_spans(text, cfg)]
     assert ages == [6, 5, 4, 3, 2, 1]
     full = len(tokenizer(text)["input_ids"])
-    ids, dropped = PromptEncoder(tokenizer, full - 5).encode(text)
+    ids, dropped = PromptEncoder(tokenizer, full - 5, cfg).encode(text)
     kept = tokenizer.decode(ids, skip_special_tokens=True)
     assert dropped == 1 and "t - 6" not in kept and "t - 5" in kept and "turn left at the sofa" in kept
     alone = len(
@@ -87,7 +86,7 @@ def test_truncation_of_compact_style_and_the_impossible_case(tokenizer):
         )["input_ids"]
     )
     with pytest.raises(PipelineError, match="sample s9: prompt needs .* without any history"):
-        PromptEncoder(tokenizer, alone - 3).encode(text, "s9")
+        PromptEncoder(tokenizer, alone - 3, cfg).encode(text, "s9")
 
 
 def _dataset(root, split, cfg, enc=None, render=True, **kw):
@@ -98,8 +97,8 @@ def _dataset(root, split, cfg, enc=None, render=True, **kw):
 
 
 def test_stored_and_rendered_prompts_agree(corpus, tokenizer):
-    enc = PromptEncoder(tokenizer, 256)
     cfg = PromptConfig(style="compact", history=False, current=4)
+    enc = PromptEncoder(tokenizer, 256, cfg)
     reader, store, ds, stored = _dataset(corpus, "train", cfg, enc, render=False)
     assert len(stored) > 10 and reader.stored_matches(cfg)
     for i in range(len(stored)):
@@ -113,7 +112,7 @@ def test_stored_and_rendered_prompts_agree(corpus, tokenizer):
 def test_previous_actions_rendered_from_frames_equal_the_stored_prompts(tmp_path, tokenizer):
     cfg = PromptConfig(style="compact", current=2, short=2, n_short=2, n_long=0, prev_actions=3)
     data = write_corpus(tmp_path / "c", {"train": 3}, prompt=cfg)
-    reader, frames, ds, rendered = _dataset(data, "train", cfg, PromptEncoder(tokenizer, 256))
+    reader, frames, ds, rendered = _dataset(data, "train", cfg, PromptEncoder(tokenizer, 256, cfg))
     for i in range(len(ds)):
         assert ds[i]["prompt"] == reader.render(ds[i], cfg, frames) == rendered.text(i)
     first = rendered.text(0).splitlines()[-1]
@@ -177,7 +176,7 @@ def test_a_style_the_frames_cannot_render_is_refused(tmp_path, corpus):
 def test_samples_stored_without_prompts_are_rendered_from_frames(tmp_path, tokenizer):
     root = write_corpus(tmp_path / "np", write_prompt=False)
     cfg = PromptConfig(style="compact", history=False, current=4)
-    reader, store, ds, data = _dataset(root, "train", cfg, PromptEncoder(tokenizer, 64))
+    reader, store, ds, data = _dataset(root, "train", cfg, PromptEncoder(tokenizer, 64, cfg))
     assert ds[0]["prompt"] is None and data.text(0) == reader.render(ds[0], cfg, store)
     assert json.loads((root / "manifest.json").read_text())["config"]["write_prompt"] is False
 

@@ -25,6 +25,9 @@ CATEGORIES = ("wall", "door", "floor", "chair", "table")
 COLORS = ("gray", "light_gray", "yellow", "brown")
 # the centre category decides the next action: door -> forward, wall -> left, chair -> right
 RULE = {"door": 3, "floor": 3, "wall": 1, "chair": 2, "table": 3}
+# rule="history": the grids are noise and the next action follows the previous one: left -> right ->
+# forward -> left (an action-history corpus)
+CYCLE = {1: 2, 2: 3, 3: 1}
 
 
 def tiny_bert(path: Path, seed: int = 0) -> Path:
@@ -65,8 +68,11 @@ def write_corpus(
     prompt: PromptConfig | None = None,
     seed: int = 0,
     write_prompt: bool = True,
+    rule: str = "grid",
+    length: tuple[int, int] = (4, 9),
 ) -> Path:
-    """frames/ + samples/ shards and manifest.json (with the prompt config) under ``root``."""
+    """frames/ + samples/ shards and manifest.json (with the prompt config) under ``root``. The actions
+    follow the current grid's centre (``rule="grid"``) or the previous action (``"history"``)."""
     episodes = episodes or {"train": 6, "val_seen": 2}
     prompt = prompt or PromptConfig(style="compact", history=False, current=4)
     rng = np.random.default_rng(seed)
@@ -74,18 +80,23 @@ def write_corpus(
     for split, n_eps in episodes.items():
         frame_tables, sample_tables = [], []
         for e in range(n_eps):
-            length = int(rng.integers(4, 9))
-            centres = rng.choice(["door", "wall", "chair", "floor"], size=length)
+            n_steps = int(rng.integers(*length))
+            centres = rng.choice(["door", "wall", "chair", "floor"], size=n_steps)
             frames = [{n: _grid(rng, n, c) for n in RESOLUTIONS} for c in centres]
             actions = [RULE[c] for c in centres[:-1]] + [0]
+            if rule == "history":
+                actions = [int(rng.integers(1, 4))]
+                while len(actions) < n_steps - 1:
+                    actions.append(CYCLE[actions[-1]])
+                actions = actions[: n_steps - 1] + [0]
             key = f"{split}/traj{e}"
-            fcols: dict[str, list] = {"frames_key": [key] * length, "step": list(range(length))}
+            fcols: dict[str, list] = {"frames_key": [key] * n_steps, "step": list(range(n_steps))}
             fcols.update(
-                dataset=["r2r"] * length,
-                split=[split] * length,
-                scene=["s0"] * length,
-                position=[[0.0, 0.0, 0.0]] * length,
-                yaw=[0.0] * length,
+                dataset=["r2r"] * n_steps,
+                split=[split] * n_steps,
+                scene=["s0"] * n_steps,
+                position=[[0.0, 0.0, 0.0]] * n_steps,
+                yaw=[0.0] * n_steps,
                 action=actions,
             )
             for n in RESOLUTIONS:
@@ -94,21 +105,21 @@ def write_corpus(
                 fcols[f"color_{n}"] = [list(f[n].color.reshape(-1)) for f in frames]
             frame_tables.append(pa.table(fcols))
             instruction = f"walk through the door number {e} and stop"
-            steps = [frame_steps(t, prompt) for t in range(length)]
+            steps = [frame_steps(t, prompt) for t in range(n_steps)]
             scols = {
-                "sample_id": [f"{split}/{e}/{t}" for t in range(length)],
-                "dataset": ["r2r"] * length,
-                "split": [split] * length,
-                "scene": ["s0"] * length,
-                "episode_id": [str(e)] * length,
-                "trajectory_id": [str(e)] * length,
-                "instruction_id": [str(e)] * length,
-                "language": ["en"] * length,
-                "instruction": [instruction] * length,
-                "step": list(range(length)),
-                "episode_length": [length] * length,
-                "actions": [action_chunk(actions, t) for t in range(length)],
-                "frames_key": [key] * length,
+                "sample_id": [f"{split}/{e}/{t}" for t in range(n_steps)],
+                "dataset": ["r2r"] * n_steps,
+                "split": [split] * n_steps,
+                "scene": ["s0"] * n_steps,
+                "episode_id": [str(e)] * n_steps,
+                "trajectory_id": [str(e)] * n_steps,
+                "instruction_id": [str(e)] * n_steps,
+                "language": ["en"] * n_steps,
+                "instruction": [instruction] * n_steps,
+                "step": list(range(n_steps)),
+                "episode_length": [n_steps] * n_steps,
+                "actions": [action_chunk(actions, t) for t in range(n_steps)],
+                "frames_key": [key] * n_steps,
                 "frame_steps": steps,
                 "prompt": pa.array(
                     [
@@ -121,7 +132,7 @@ def write_corpus(
                     ],
                     pa.string(),
                 ),
-                "prompt_style": [prompt.style] * length,
+                "prompt_style": [prompt.style] * n_steps,
             }
             sample_tables.append(pa.table(scols))
         write_shard(root, f"frames/{shard_name(split, 0, 1)}", frame_tables, frames_schema(RESOLUTIONS), opts)

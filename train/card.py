@@ -103,15 +103,64 @@ def _selection_text(selection: dict[str, Any]) -> str:
     return text + "."
 
 
+def _reads_text(reads: dict[str, Any] | None) -> str:
+    """The reading report of every reported split, or why there is none."""
+    from solnav.train.reads import reading_table
+
+    if not reads:
+        return "Not measured (`train.reads_samples = 0`)."
+    out = [
+        "Step-0 accuracy with one part of every prompt replaced by the same part of a sample of another "
+        "trajectory (seeded; `pipeline predict --json` gives it for any corpus). A part the policy reads "
+        "costs accuracy when replaced; `grids (blank)` shows no depth and masks every label."
+    ]
+    for split, report in reads.items():
+        excluded = report.get("excluded_trajectories") or 0
+        note = f", without the {excluded} trajectories that selected the checkpoint" if excluded else ""
+        out.append(f"`{split}` ({report['samples']} samples{note}):\n\n{reading_table(report)}")
+    return "\n\n".join(out)
+
+
+def _stock_load(cfg: dict[str, Any], base: dict[str, Any]) -> str:
+    """How to load the adapter without this package (PEFT and transformers only)."""
+    head = cfg["head"]
+    lines = [
+        "Without this package (PEFT onto the policy module of `solnav.train.model`):",
+        "",
+        "```python",
+        "from peft import PeftModel",
+        "from transformers import AutoModel",
+        "from solnav.train.model import ChunkHeads, SolNavPolicy, keep_layers",
+        "",
+        f"backbone = keep_layers(AutoModel.from_pretrained({(base['hub_id'] or base['source'])!r}), "
+        f"{int(cfg.get('encoder_layers', 0))})",
+        "hidden = backbone.config.hidden_size",
+    ]
+    width = f", mlp_hidden={cfg['head_hidden']}" if cfg.get("head_hidden") else ""
+    aux = int(cfg.get("aux_previous", 0))
+    aux_heads = f"ChunkHeads(hidden, {head!r}, steps={aux}{width})" if aux else "None"
+    lines += [
+        f"heads = ChunkHeads(hidden, {head!r}{width})",
+        f"policy = SolNavPolicy(backbone, heads, {cfg['pooling']!r}, {aux_heads})",
+        'model = PeftModel.from_pretrained(policy, ".")',
+        "```",
+    ]
+    if aux:
+        lines.append(f"\n`aux_heads` ({aux} of them, training only) predicted the actions before the step.")
+    return "\n".join(lines)
+
+
 def model_card(
     resolved: dict[str, Any],
     summary: dict[str, Any],
     split_metrics: dict[str, Any],
     spec: ObservationSpec | None,
     selection: dict[str, Any],
+    reads: dict[str, Any] | None = None,
 ) -> str:
     """README.md of a train output: YAML front matter PEFT and the Hub read, then data, spec, metrics
-    (with the selection split and its held-out episodes, ``selection``) and the few lines that load it."""
+    (with the selection split and its held-out episodes, ``selection``), what the policy reads (``reads``:
+    the reading report per split) and the few lines that load it."""
     base = resolved["base_model"]
     cfg = resolved["config"]
     front = ["---", "library_name: peft", "pipeline_tag: text-classification", "language:", "- en"]
@@ -146,6 +195,10 @@ Prompts: {resolved["prompt_source"]} (style `{resolved["prompt"]["style"]}`).
 
 {_metrics_table(split_metrics, selection)}
 
+## What this policy reads
+
+{_reads_text(reads)}
+
 ## Observation spec
 
 Evaluation and prediction refuse observations made with other settings (`observation_spec.json`).
@@ -169,6 +222,8 @@ corpus = Corpus.open("../corpus")                           # a corpus with the 
 rows = corpus.samples("val_unseen", limit=8)
 chunks, probs = policy.predict_rows(corpus, rows)           # (8, 4) action ids, (8, 4, 4) probabilities
 ```
+
+{_stock_load(cfg, base)}
 
 Files: `adapter_model.safetensors` (LoRA weights and the heads), `adapter_config.json` (PEFT),
 `tokenizer/`, `train_config.json` (resolved config, base model, `id2label`), `observation_spec.json`,

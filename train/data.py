@@ -15,7 +15,6 @@
 from __future__ import annotations
 
 import hashlib
-import re
 import zlib
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -32,21 +31,9 @@ from solnav.pipeline.corpus import Corpus, FrameStore, check_labels
 from solnav.pipeline.errors import PipelineError
 from solnav.pipeline.obs.actions import CHUNK_SIZE
 from solnav.pipeline.obs.noise import NoiseConfig
-from solnav.pipeline.obs.prompt import PromptConfig
+from solnav.pipeline.obs.prompt import PromptConfig, history_spans, render_inputs, replace_part
 from solnav.pipeline.shards import SAMPLES_SCHEMA, validate_schema
-
-# History blocks of every prompt style, with their age k (``[Time Step -k]`` / ``t-k``): the units the
-# truncation drops. The instruction and the current block (k = 0) never match.
-_BLOCK_PATTERNS = (
-    re.compile(r"^\[Time Step -(?P<k>\d+)\][^\n]*\n(?:[^\n]+\n)*\n?", re.M),
-    re.compile(r"^t-(?P<k>\d+) \d+x\d+: [^\n]*\n", re.M),
-)
-
-
-def history_blocks(text: str) -> list[tuple[int, int, int]]:
-    """``(age, start, end)`` of every history block in a rendered prompt, oldest first."""
-    blocks = [(int(m["k"]), m.start(), m.end()) for pat in _BLOCK_PATTERNS for m in pat.finditer(text)]
-    return sorted(blocks, key=lambda b: (-b[0], b[1]))
+from solnav.train.model import IGNORE_INDEX
 
 
 @dataclass
@@ -84,11 +71,13 @@ class TruncationStats:
 
 class PromptEncoder:
     """Tokenize a prompt to at most ``max_length`` tokens (special tokens included) by dropping whole
-    history blocks, oldest first. Shared by training and :class:`solnav.train.policy.Policy`."""
+    history blocks, oldest first, at the spans the prompt module gives for ``cfg``'s style and layout.
+    Shared by training and :class:`solnav.train.policy.Policy`."""
 
-    def __init__(self, tokenizer: Any, max_length: int) -> None:
+    def __init__(self, tokenizer: Any, max_length: int, cfg: PromptConfig) -> None:
         self.tokenizer = tokenizer
         self.max_length = int(max_length)
+        self.cfg = cfg
 
     def _ids(self, text: str) -> list[int]:
         return self.tokenizer(text, add_special_tokens=True, truncation=False, verbose=False)["input_ids"]
@@ -101,7 +90,7 @@ class PromptEncoder:
         n0 = len(ids)
         dropped = 0
         if n0 > self.max_length:
-            blocks = history_blocks(text)
+            blocks = history_spans(text, self.cfg)
             sizes = [
                 len(self.tokenizer(text[s:e], add_special_tokens=False)["input_ids"]) for _, s, e in blocks
             ]
@@ -251,7 +240,10 @@ class PromptDataset(torch.utils.data.Dataset):
     prompt, or rendered from frames with the row's recorded noise).
 
     ``noise`` (``train.noise``) draws training-time noise on rows that record none; ``set_epoch``
-    changes its seed when ``fresh_noise`` is on (Trainer calls it each epoch through ``EpochCallback``)."""
+    changes its seed when ``fresh_noise`` is on (Trainer calls it each epoch through ``EpochCallback``).
+    ``part_dropout`` blanks a prompt part with its probability, drawn per sample and epoch.
+    ``aux_previous`` appends the actions taken at steps t-1 .. t-k to the labels (-100 before the
+    episode start), the targets of the auxiliary heads."""
 
     def __init__(
         self,
@@ -264,6 +256,8 @@ class PromptDataset(torch.utils.data.Dataset):
         noise: NoiseConfig | None = None,
         noise_seed: int = 0,
         fresh_noise: bool = False,
+        part_dropout: dict[str, float] | None = None,
+        aux_previous: int = 0,
     ) -> None:
         self.samples = samples
         self.encoder = encoder
@@ -273,8 +267,27 @@ class PromptDataset(torch.utils.data.Dataset):
         self.noise = noise
         self.noise_seed = int(noise_seed)
         self.fresh_noise = fresh_noise
+        self.part_dropout = dict(part_dropout or {})
         self.epoch = 0
-        self.labels = labels_of(samples)
+        self.chunks = labels_of(samples)
+        """(N, CHUNK_SIZE) action chunks, the heads' targets."""
+        self.labels = self.chunks
+        if aux_previous:
+            self.labels = np.concatenate([self.chunks, self._previous(aux_previous)], axis=1)
+
+    def _previous(self, k: int) -> np.ndarray:
+        """(N, k) actions at steps t-1 .. t-k of every sample (``IGNORE_INDEX`` before the start)."""
+        cols = self.samples.data
+        keys, steps = cols.column("frames_key").to_pylist(), cols.column("step").to_pylist()
+        which = cols.column(CORPUS_COLUMN).to_pylist()
+        out = np.full((len(keys), k), IGNORE_INDEX, dtype=np.int64)
+        for i, (key, t, c) in enumerate(zip(keys, steps, which, strict=True)):
+            store = self.stores[c]
+            if store is None:
+                raise PipelineError("train.aux_previous: needs the corpus frames shards")
+            before = [t - j for j in range(1, k + 1) if t - j >= 0]
+            out[i, : len(before)] = store.actions(key, before)
+        return out
 
     def __len__(self) -> int:
         return len(self.samples)
@@ -282,18 +295,32 @@ class PromptDataset(torch.utils.data.Dataset):
     def set_epoch(self, epoch: int) -> None:
         self.epoch = int(epoch)
 
+    def _dropped(self, sample_id: str) -> list[str]:
+        """The parts this sample's prompt shows blanked this epoch."""
+        if not self.part_dropout:
+            return []
+        rng = np.random.default_rng([self.noise_seed, zlib.crc32(sample_id.encode()), self.epoch, 17])
+        return [part for part, rate in self.part_dropout.items() if rng.random() < rate]
+
     def text(self, i: int) -> str:
         row = self.samples[int(i)]
         k = int(row[CORPUS_COLUMN])
         corpus, store = self.corpora[k], self.stores[k]
+        noise: tuple[NoiseConfig, int] | bool = True
         if self.noise is not None and row["noise"] == NOISE_COLUMNS["noise"]:
             seed = self.noise_seed + zlib.crc32(row["sample_id"].encode())
             if self.fresh_noise:
                 seed += 1_000_003 * self.epoch
-            return corpus.render(row, self.prompt, store, noise=(self.noise, seed))
+            noise = (self.noise, seed)
+        drop = self._dropped(row["sample_id"])
         if store is None:
             return row["prompt"]
-        return corpus.prompt(row, self.prompt, store)
+        if noise is True and not drop:
+            return corpus.prompt(row, self.prompt, store)
+        inputs = corpus.inputs(row, self.prompt, store, noise=noise)
+        for part in drop:
+            inputs = replace_part(inputs, part, self.prompt)
+        return render_inputs(inputs, self.prompt)
 
     def __getitem__(self, i: int) -> dict[str, Any]:
         assert self.encoder is not None

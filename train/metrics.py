@@ -78,7 +78,7 @@ def trainer_metrics(eval_pred: Any) -> dict[str, float]:
     if isinstance(logits, tuple):
         logits = logits[0]
     pred = np.asarray(logits).argmax(-1)
-    labels = np.asarray(labels)
+    labels = np.asarray(labels)[:, : pred.shape[1]]  # the chunk's labels (auxiliary targets follow)
     out = {f"step{k}_accuracy": float((pred[:, k] == labels[:, k]).mean()) for k in range(labels.shape[1])}
     out["chunk_exact_match"] = float((pred == labels).all(1).mean())
     return out

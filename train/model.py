@@ -224,17 +224,31 @@ def chunk_loss(logits: torch.Tensor, labels: torch.Tensor, weights: torch.Tensor
 
 class SolNavPolicy(nn.Module):
     """Backbone + pooling + chunk heads. ``forward`` returns ``{"logits": (B, steps, classes)}`` and,
-    given ``labels`` (B, steps), the weighted chunk loss as ``"loss"`` (what HF Trainer reads)."""
+    given ``labels`` (B, steps), the weighted chunk loss as ``"loss"`` (what HF Trainer reads).
+
+    ``aux_heads`` (optional, training only) predict the actions taken *before* the current step from the
+    same pooled prompt: the grids show them (the view turns or comes closer), so this auxiliary target
+    teaches the encoder to read the change between frames. Their labels follow the chunk's in ``labels``
+    (B, steps + aux), their loss is added with ``aux_weight``; ``logits`` stays the chunk's."""
 
     # The loss is a per-batch mean: Trainer must divide it by the gradient-accumulation steps itself.
     accepts_loss_kwargs = False
 
-    def __init__(self, backbone: nn.Module, heads: ChunkHeads, pooling: str) -> None:
+    def __init__(
+        self,
+        backbone: nn.Module,
+        heads: ChunkHeads,
+        pooling: str,
+        aux_heads: ChunkHeads | None = None,
+        aux_weight: float = 0.5,
+    ) -> None:
         super().__init__()
         if pooling not in POOLINGS:
             raise PipelineError(f"train.pooling: {pooling!r} is not one of {', '.join(POOLINGS)}")
         self.backbone = backbone
         self.heads = heads
+        self.aux_heads = aux_heads
+        self.aux_weight = float(aux_weight)
         self.pooling = pooling
         self.class_weights: torch.Tensor | None = None
 
@@ -271,8 +285,45 @@ class SolNavPolicy(nn.Module):
         logits = self.heads(pooled)
         result = {"logits": logits}
         if labels is not None:
-            result = {"loss": chunk_loss(logits, labels, self.class_weights), "logits": logits}
+            steps = logits.shape[1]
+            loss = chunk_loss(logits, labels[:, :steps], self.class_weights)
+            if self.aux_heads is not None and labels.shape[1] > steps:
+                loss = loss + self.aux_weight * chunk_loss(self.aux_heads(pooled), labels[:, steps:], None)
+            result = {"loss": loss, "logits": logits}
         return result
+
+
+def keep_layers(backbone: nn.Module, layers: int) -> nn.Module:
+    """Keep the first ``layers`` transformer layers of a pretrained encoder (0: all): a smaller, faster
+    encoder with the same pretrained weights, so a CPU budget buys more steps. The layer stack is the
+    ``nn.ModuleList`` as long as ``config.num_hidden_layers`` (``encoder.layer`` in BERT, ``layers`` in
+    Qwen3)."""
+    n = int(getattr(backbone.config, "num_hidden_layers", 0))
+    if not layers or layers == n:
+        return backbone
+    if not 0 < layers < n:
+        raise PipelineError(f"train.encoder_layers: {layers} is not between 1 and this encoder's {n} layers")
+    stack = next((m for m in backbone.modules() if isinstance(m, nn.ModuleList) and len(m) == n), None)
+    if stack is None:
+        raise PipelineError("train.encoder_layers: cannot find this encoder's layer stack")
+    del stack[layers:]
+    backbone.config.num_hidden_layers = layers
+    return backbone
+
+
+def _policy_module(
+    source: str, pooling: str, head: str, head_hidden: int, head_dropout: float, layers: int, aux: int,
+    aux_weight: float, seed: int = 0,
+) -> SolNavPolicy:  # fmt: skip
+    """The policy before LoRA; the heads are initialised from ``seed`` (after the backbone is loaded)."""
+    backbone = keep_layers(load_backbone(source), layers)
+    hidden = int(backbone.config.hidden_size)
+    torch.manual_seed(seed)
+    heads = ChunkHeads(hidden, head, mlp_hidden=head_hidden, dropout=head_dropout)
+    aux_heads = (
+        ChunkHeads(hidden, head, steps=aux, mlp_hidden=head_hidden, dropout=head_dropout) if aux else None
+    )
+    return SolNavPolicy(backbone, heads, pooling, aux_heads, aux_weight)
 
 
 def build_policy(
@@ -288,41 +339,45 @@ def build_policy(
     target_modules: Sequence[str] = (),
     lora_layers: Sequence[int] = (),
     seed: int = 0,
+    encoder_layers: int = 0,
+    aux_steps: int = 0,
+    aux_weight: float = 0.5,
 ) -> Any:
     """A trainable PEFT model: LoRA on the backbone's attention, heads trained in full and saved with it.
 
     The heads are initialised from ``seed`` so the same config builds the same starting point."""
     from peft import LoraConfig, get_peft_model
 
-    backbone = load_backbone(source)
-    hidden = int(backbone.config.hidden_size)
-    torch.manual_seed(seed)
-    policy = SolNavPolicy(
-        backbone, ChunkHeads(hidden, head, mlp_hidden=head_hidden, dropout=head_dropout), pooling
+    policy = _policy_module(
+        source, pooling, head, head_hidden, head_dropout, encoder_layers, aux_steps, aux_weight, seed
     )
     config = LoraConfig(
         r=lora_r,
         lora_alpha=lora_alpha,
         lora_dropout=lora_dropout,
-        target_modules=lora_targets(backbone, target_modules),
-        modules_to_save=["heads"],
+        target_modules=lora_targets(policy.backbone, target_modules),
+        modules_to_save=["heads"] + (["aux_heads"] if aux_steps else []),
         bias="none",
         # LoRA on the top layers only also stops the backward pass there: a cheaper CPU run
-        layers_to_transform=_layer_indices(backbone, lora_layers),
+        layers_to_transform=_layer_indices(policy.backbone, lora_layers),
     )
     return get_peft_model(policy, config)
 
 
 def load_policy(
-    adapter_dir: str | Path, source: str, *, pooling: str, head: str, head_hidden: int = 0
+    adapter_dir: str | Path,
+    source: str,
+    *,
+    pooling: str,
+    head: str,
+    head_hidden: int = 0,
+    encoder_layers: int = 0,
+    aux_steps: int = 0,
 ) -> Any:
     """Rebuild the base policy and load adapter + heads from a ``save_pretrained`` dir (inference mode)."""
     from peft import PeftModel
 
-    backbone = load_backbone(source)
-    policy = SolNavPolicy(
-        backbone, ChunkHeads(int(backbone.config.hidden_size), head, mlp_hidden=head_hidden), pooling
-    )
+    policy = _policy_module(source, pooling, head, head_hidden, 0.1, encoder_layers, aux_steps, 0.5)
     from safetensors import SafetensorError
 
     weights = Path(adapter_dir) / "adapter_model.safetensors"

@@ -79,12 +79,12 @@ class Policy:
         self.tokenizer = tokenizer
         self.root = Path(root)
         self.info = info
-        self.encoder = PromptEncoder(tokenizer, int(info["max_length"]))
         self.prompt_config = (
             prompt_config_from_dict(info["prompt"], str(root / CONFIG_FILE))
             if info.get("prompt")
             else PromptConfig()
         )
+        self.encoder = PromptEncoder(tokenizer, int(info["max_length"]), self.prompt_config)
         data_prompt = info.get("data_prompt")
         self.data_prompt = (
             prompt_config_from_dict(data_prompt, str(root / CONFIG_FILE)) if data_prompt else None
@@ -111,7 +111,13 @@ class Policy:
         source = resolve_model_source(base_model or _local_source(root, info["model_source"]))
         tokenizer = load_tokenizer(str(root / "tokenizer"), cfg["pooling"])
         model = load_policy(
-            root, source, pooling=cfg["pooling"], head=cfg["head"], head_hidden=cfg["head_hidden"]
+            root,
+            source,
+            pooling=cfg["pooling"],
+            head=cfg["head"],
+            head_hidden=cfg["head_hidden"],
+            encoder_layers=int(cfg.get("encoder_layers", 0)),
+            aux_steps=int(cfg.get("aux_previous", 0)),
         )
         model.to(torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu")))
         return cls(model, tokenizer, root, info)
@@ -201,6 +207,39 @@ class Policy:
     ) -> tuple[np.ndarray, np.ndarray]:
         """Chunks and probabilities for corpus rows (``Corpus.samples``)."""
         return self.predict(self.prompts_for(corpus, rows), batch_size)
+
+    def selection_keys(self, split: str) -> set[str]:
+        """The trajectories (``frames_key``) of ``split`` that selected this checkpoint (its
+        ``train.selection`` held-out set; empty for another split or a checkpoint without one)."""
+        path = self.root / "metrics.json"
+        if not path.is_file():
+            return set()
+        try:
+            selection = json.loads(path.read_text(encoding="utf-8")).get("selection") or {}
+        except (OSError, ValueError, AttributeError) as exc:
+            raise PipelineError(f"{path}: unreadable train metrics ({exc})") from None
+        return set(selection.get("held_out") or []) if selection.get("split") == split else set()
+
+    def reads(
+        self,
+        corpus: Corpus,
+        split: str,
+        *,
+        limit: int = 400,
+        seed: int = 0,
+        batch_size: int = 32,
+        allow: Sequence[str] = (),
+        include_selection: bool = False,
+    ) -> dict[str, Any]:
+        """What this policy reads (:func:`solnav.train.reads.reading_report`) on ``limit`` seeded samples
+        of ``split``, without the trajectories that selected it unless ``include_selection``."""
+        from solnav.train.reads import reading_report
+
+        self.check_corpus(corpus, allow)
+        exclude = set() if include_selection else self.selection_keys(split)
+        return reading_report(
+            self, corpus, split, limit=limit, seed=seed, batch_size=batch_size, exclude=exclude
+        )
 
     def score(
         self, corpus: Corpus, split: str, *, limit: int = 0, batch_size: int = 16, allow: Sequence[str] = ()

@@ -35,7 +35,7 @@ from solnav.pipeline.lock import out_dir_lock
 from solnav.pipeline.logs import LOGGER, stage_log
 from solnav.pipeline.obs.actions import ACTION_NAMES
 from solnav.pipeline.obs.noise import NoiseConfig
-from solnav.pipeline.obs.prompt import PromptConfig
+from solnav.pipeline.obs.prompt import PROMPT_PARTS, PromptConfig, prompt_parts
 from solnav.pipeline.portable import portable_name, public
 from solnav.pipeline.report import heading, make_console
 from solnav.pipeline.shards import write_json_atomic, write_text_atomic
@@ -112,6 +112,18 @@ class TrainConfig:
     fresh_noise: bool = False
     """Draw new noise every epoch (else one fixed draw per sample)."""
     noise_seed: int = 0
+    part_dropout: dict[str, float] = field(default_factory=dict)
+    """Per prompt part (``prev_actions``, ``instruction``, ``grids.short``, ...: the names of
+    ``pipeline.obs.prompt.PROMPT_PARTS``), the probability that a training prompt shows it blanked
+    (previous actions ``none``, no instruction, grids masked), drawn per sample and epoch from
+    ``noise_seed``: the model cannot lean on that part alone. Validation prompts are intact."""
+    aux_previous: int = 0
+    """Auxiliary heads that predict the last ``aux_previous`` actions taken before the current step
+    (training only): the frames show them, so they teach the encoder to read the change between grids."""
+    aux_weight: float = 0.5
+    """Weight of the auxiliary loss beside the chunk loss."""
+    encoder_layers: int = 0
+    """Keep only the first N layers of the pretrained encoder (0: all): faster steps on a CPU budget."""
     class_weights: Literal["balanced", "none"] = "balanced"
     class_weight_labels: Literal["step0", "all"] = "step0"
     """Labels the balanced weights count: ``step0`` (the next action; the authors' code) or ``all`` four
@@ -144,6 +156,9 @@ class TrainConfig:
     for metrics.json; the count is recorded there."""
     length_stats_samples: int = 2000
     """Samples per split measured for the length report before training (0: all)."""
+    reads_samples: int = 400
+    """Seeded samples per validation split for the reading report in metrics.json and the model card
+    (the step-0 accuracy with each prompt part taken from another sample; 0: not measured)."""
 
     def __post_init__(self) -> None:
         for name in (
@@ -169,6 +184,16 @@ class TrainConfig:
             raise PipelineError("train.data: no input directory")
         if self.head_learning_rate < 0:
             raise PipelineError(f"train.head_learning_rate: expected >= 0, got {self.head_learning_rate}")
+        for part, rate in self.part_dropout.items():
+            if part not in PROMPT_PARTS:
+                raise PipelineError(
+                    f"train.part_dropout: {part!r} is not a prompt part ({', '.join(PROMPT_PARTS)})"
+                )
+            if isinstance(rate, bool) or not isinstance(rate, int | float) or not 0 <= rate <= 1:
+                raise PipelineError(f"train.part_dropout.{part}: expected a probability, got {rate!r}")
+        for name in ("aux_previous", "encoder_layers"):
+            if getattr(self, name) < 0:
+                raise PipelineError(f"train.{name}: expected an integer >= 0, got {getattr(self, name)}")
 
 
 def precision_flags(precision: str) -> dict[str, bool]:
@@ -238,8 +263,9 @@ def needs_frames(
     cfg: TrainConfig, corpora: Sequence[Corpus], splits: Sequence[str], want: PromptConfig
 ) -> bool:
     """Whether any sample's text must be rendered from frames: training noise, a corpus whose stored
-    prompts follow another config, or samples stored without a prompt (``--no-prompt``)."""
-    if cfg.noise:
+    prompts follow another config, or samples stored without a prompt (``--no-prompt``); part dropout
+    and the auxiliary targets read the frames too."""
+    if cfg.noise or cfg.part_dropout or cfg.aux_previous:
         return True
     for c in corpora:
         if not c.stored_matches(want):
@@ -342,15 +368,20 @@ def _prepare(cfg: TrainConfig, console: Any) -> _Prepared:
     stores = [c.frames(res, [s for s in splits if c.frame_files(s)]) if render else None for c in corpora]
     max_positions = getattr(AutoConfig.from_pretrained(source), "max_position_embeddings", None)
     max_length = min(cfg.max_length, int(max_positions or cfg.max_length))
-    encoder = PromptEncoder(tokenizer, max_length)
+    encoder = PromptEncoder(tokenizer, max_length, prompt_cfg)
 
-    def dataset(samples: Any, fresh: bool) -> PromptDataset:
+    missing = sorted(set(cfg.part_dropout) - set(prompt_parts(prompt_cfg)))
+    if missing:
+        raise PipelineError(f"train.part_dropout: this prompt layout has no part {missing[0]!r}")
+
+    def dataset(samples: Any, training: bool) -> PromptDataset:
         return PromptDataset(
             samples, encoder, corpora=corpora, prompt=prompt_cfg, stores=stores, noise=noise,
-            noise_seed=cfg.noise_seed, fresh_noise=fresh,
+            noise_seed=cfg.noise_seed, fresh_noise=training and cfg.fresh_noise,
+            part_dropout=cfg.part_dropout if training else {}, aux_previous=cfg.aux_previous,
         )  # fmt: skip
 
-    train_set = dataset(train_ds, cfg.fresh_noise)
+    train_set = dataset(train_ds, True)
     eval_full = {s: dataset(ds, False) for s, ds in eval_sets.items()}
     same = selection["holdout"] == 0 and selection["split"] in eval_full
     selection_set = eval_full[selection["split"]] if same else dataset(selection_ds, False)
@@ -369,7 +400,7 @@ def _prepare(cfg: TrainConfig, console: Any) -> _Prepared:
     weights = None
     if cfg.class_weights == "balanced":
         steps = 1 if cfg.class_weight_labels == "step0" else None
-        weights = balanced_class_weights(train_set.labels, clamp=cfg.class_weight_clamp, steps=steps)
+        weights = balanced_class_weights(train_set.chunks, clamp=cfg.class_weight_clamp, steps=steps)
     return _Prepared(
         source,
         tokenizer,
@@ -491,7 +522,7 @@ def _resolved(cfg: TrainConfig, chash: str, prep: _Prepared) -> dict[str, Any]:
         "prompt_source": "rendered" if prep.render else "stored",
         "class_weights": None if prep.weights is None else [float(w) for w in prep.weights],
         "id2label": dict(enumerate(ACTION_NAMES)),
-        "majority_classes": majority_classes(prep.train_set.labels),
+        "majority_classes": majority_classes(prep.train_set.chunks),
         "data": [data_record(c) for c in prep.corpora],
         "data_sha256": data_fingerprints(cfg.data, Path(cfg.out)),
     }
@@ -527,6 +558,9 @@ def _trainer(cfg: TrainConfig, prep: _Prepared, args: Any, progress: bool, callb
         target_modules=cfg.lora.target_modules,
         lora_layers=cfg.lora.layers,
         seed=cfg.seed,
+        encoder_layers=cfg.encoder_layers,
+        aux_steps=cfg.aux_previous,
+        aux_weight=cfg.aux_weight,
     )
     model.set_class_weights(prep.weights)
     train_set = prep.train_set
@@ -620,14 +654,14 @@ def _score(
     """Score the selected model on every validation split; write metrics.json, curves.png, the card."""
     from solnav.train.metrics import chunk_metrics, plot_curves
 
-    out, labels = Path(cfg.out), prep.train_set.labels
+    out, labels = Path(cfg.out), prep.train_set.chunks
 
     def scored(ds: Any) -> dict[str, Any]:
         pred = trainer.predict(_subset(cfg, ds))
         logits = pred.predictions[0] if isinstance(pred.predictions, tuple) else pred.predictions
-        return chunk_metrics(
-            np.asarray(logits).argmax(-1), np.asarray(pred.label_ids), resolved["majority_classes"]
-        )
+        pred_chunks = np.asarray(logits).argmax(-1)
+        gt = np.asarray(pred.label_ids)[:, : pred_chunks.shape[1]]  # without the auxiliary targets
+        return chunk_metrics(pred_chunks, gt, resolved["majority_classes"])
 
     split_metrics = {split: scored(ds) for split, ds in prep.eval_full.items()}
     selection = prep.selection
@@ -659,7 +693,9 @@ def _score(
     if not trainer.args.should_save:
         return summary
     plot_curves(trainer.state.log_history, out / "curves.png", sel["majority_baseline"]["step0_accuracy"])
-    write_json_atomic(
+    reads = _reads(cfg, prep, trainer)
+    summary.update(_reads_summary(reads, cfg.eval_splits[0]))
+    write_json_atomic(  # last but the card: its presence marks a finished run
         out / "metrics.json",
         {
             "summary": public(summary, out),
@@ -671,9 +707,44 @@ def _score(
             "lengths": prep.lengths,
             "train": {k: v for k, v in result.metrics.items() if isinstance(v, (int, float))},
             "log_history": trainer.state.log_history,
+            "reads": reads,
         },
     )
     write_text_atomic(
-        out / "README.md", model_card(resolved, summary, split_metrics, spec, {**selection, "metrics": sel})
+        out / "README.md",
+        model_card(resolved, summary, split_metrics, spec, {**selection, "metrics": sel}, reads),
     )
     return summary
+
+
+def _reads(cfg: TrainConfig, prep: _Prepared, trainer: Any) -> dict[str, Any]:
+    """The reading report of the saved checkpoint on every validation split (as reported: without the
+    selection's held-out trajectories)."""
+    if not cfg.reads_samples:
+        return {}
+    from solnav.train.policy import Policy
+    from solnav.train.reads import reading_report
+
+    policy = Policy.from_pretrained(cfg.out, device=str(trainer.args.device))
+    held = set(prep.selection.get("held_out") or [])
+    out = {}
+    for split in cfg.eval_splits:
+        corpus = next(c for c in prep.corpora if c.frame_files(split))
+        exclude = held if split == prep.selection["split"] else set()
+        out[split] = reading_report(
+            policy, corpus, split, limit=cfg.reads_samples, seed=cfg.seed, exclude=exclude,
+            batch_size=cfg.eval_batch_size,
+        )  # fmt: skip
+    return out
+
+
+def _reads_summary(reads: dict[str, Any], split: str) -> dict[str, Any]:
+    """The headline of the reading report: the first validation split's step-0 accuracy intact and
+    with the grids (every block) swapped."""
+    if split not in reads:
+        return {}
+    r = reads[split]
+    return {
+        "reads_step0_intact": r["intact"]["step0_accuracy"],
+        "reads_step0_grids_swapped": r["parts"]["grids"]["step0_accuracy"],
+    }

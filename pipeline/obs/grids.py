@@ -29,7 +29,6 @@ from typing import Any
 import numpy as np
 
 from solnav.pipeline.errors import PipelineError
-from solnav.pipeline.obs import _kernels
 from solnav.pipeline.obs.colors import DEFAULT_COLOR_TABLE, ColorTable
 from solnav.pipeline.obs.semantics import UNKNOWN_CATEGORY
 
@@ -196,6 +195,8 @@ def extract_grids(
     dmean = np.empty(total, dtype=np.float32)
     scode = np.empty(total, dtype=np.int64)
     ccode = np.empty(total, dtype=np.int64)
+    from solnav.pipeline.obs import _kernels  # numba: compiled on first use, not on every import
+
     _kernels.one_pass(
         rgb, _words(rgb), depth, semantic, ct.lut, rowbin, colstart, big, len(table), len(ct.names),
         res_arr, dmean, scode, ccode,

@@ -20,6 +20,9 @@ from solnav.pipeline.obs.colors import DEFAULT_COLOR_TABLE
 from solnav.pipeline.obs.grids import Frame, Grid
 from solnav.pipeline.obs.semantics import MPCAT40
 
+MASK_TOKEN = "[MASK]"
+"""The label a masked cell shows (noise masking, and a blanked grid in the reading ablation)."""
+
 DEFAULT_SEMANTIC_VOCAB: tuple[str, ...] = tuple(n for n in MPCAT40 if n not in ("void", "unlabeled"))
 """Replacement vocabulary for semantics: mpcat40 without ``void`` and ``unlabeled``."""
 
@@ -33,7 +36,7 @@ class NoiseConfig:
     replace_semantic: float = 0.0
     replace_color: float = 0.0
     depth_jitter: float = 0.0
-    mask_token: str = "[MASK]"
+    mask_token: str = MASK_TOKEN
     semantic_vocab: list[str] = field(default_factory=list)
     """Replacement labels for semantics; empty: :data:`DEFAULT_SEMANTIC_VOCAB`."""
     color_vocab: list[str] = field(default_factory=list)

@@ -539,6 +539,117 @@ def _rxr_files(root: Path, split_eps: dict[str, list[dict[str, Any]]]) -> None:
             _write_json_gz(d / f"{split}_{role}_gt.json.gz", gt)
 
 
+class _Writer:
+    """Scenes and episodes as :func:`generate` writes them: one house at a time, episode and trajectory
+    ids counted in the order houses are added, so extra validation houses and paths added after the
+    default ones leave the default episodes (and so the training data) as they were."""
+
+    def __init__(self, out: Path, seed: int, fmt: str) -> None:
+        self.out, self.seed, self.fmt = out, seed, fmt
+        self.scene_root = out / "scene_datasets" / "synthetic"
+        self.scene_root.mkdir(parents=True, exist_ok=True)
+        write_dataset_config(self.scene_root)
+        self.split_eps: dict[str, list[dict[str, Any]]] = {s: [] for s in SPLITS}
+        self.scene_info: list[dict[str, Any]] = []
+        self.categories: set[str] = set()
+        self.episode_id = 1 if fmt == "r2r" else 0
+        self.trajectory_id = 1
+        self.max_dev, self.max_final = 0.0, 0.0
+        self.replay_sim = MeshSimulator(_sim_config(fmt))
+
+    def name(self, i: int) -> str:
+        return f"synth{self.seed % 1000:03d}_{i:02d}"
+
+    def house(self, i: int, two_storey: bool) -> tuple[House, Path, np.random.Generator, dict[str, Any]]:
+        """Build and write house ``i`` (its navigability map included): the house, its glb, the random
+        generator that goes on to plan its paths, and its file statistics."""
+        name = self.name(i)
+        rng = np.random.default_rng([self.seed, i])
+        house = build_house(name, rng, two_storey=two_storey)
+        scene_dir = self.scene_root / name
+        stats = write_scene(house, scene_dir)
+        self.categories.update(stats["categories"])
+        glb = scene_dir / f"{name}.glb"
+        nf = nav_file(glb)
+        nf.unlink(missing_ok=True)
+        nav_sim = MeshSimulator(_sim_config("r2r"))
+        nav_sim.open_scene(glb)
+        nav_sim.navmap(0.0, NAV_AGENT_HEIGHT).save(nf)
+        return house, glb, rng, {k: v for k, v in stats.items() if k != "categories"}
+
+    def paths(self, house: House, glb: Path, n: int, rng: np.random.Generator, split_of: Any) -> int:
+        """Plan ``n`` trajectories in a house and add their episodes; ``split_of(k, count)`` names the
+        split of the k-th. Returns how many were planned."""
+        trajs = _scene_episodes(house, glb, self.fmt, n, rng)
+        self.replay_sim.open_scene(glb)
+        for k, t in enumerate(trajs):
+            dev, final = replay_deviation(self.replay_sim, t)
+            self.max_dev, self.max_final = max(self.max_dev, dev), max(self.max_final, final)
+            self._episodes(house, t, glb, rng, split_of(k, len(trajs)))
+            self.trajectory_id += 1
+        return len(trajs)
+
+    def _episodes(
+        self, house: House, t: dict[str, Any], glb: Path, rng: np.random.Generator, split: str
+    ) -> None:
+        scene_id = f"synthetic/{glb.stem}/{glb.name}"
+        if self.fmt == "r2r":
+            n_instr = 3 if rng.random() < 0.8 else 2
+            for text in _texts(house, t, rng, n_instr):
+                self._add(split, {"text": text, "traj": t, "scene_id": scene_id})
+            return
+        langs = ["en-US", "en-IN", "hi-IN"]
+        for role in ("guide", "follower"):
+            lang = langs[int(rng.integers(len(langs)))]
+            text = _hindi(house, t["path"]) if lang == "hi-IN" else _texts(house, t, rng, 1)[0]
+            extra = {"instruction_id": self.episode_id, "role": role, "language": lang}
+            extra.update(annotator_id=int(rng.integers(100)), edit_distance=round(float(rng.random()), 3))
+            self._add(split, {"text": text, "traj": t, "scene_id": scene_id, **extra})
+
+    def _add(self, split: str, episode: dict[str, Any]) -> None:
+        ids = {"episode_id": self.episode_id, "trajectory_id": self.trajectory_id}
+        self.split_eps[split].append({**ids, **episode})
+        self.episode_id += 1
+
+    def summary(self, t0: float) -> dict[str, Any]:
+        """Write the episode files; the JSON-able summary of everything written."""
+        ds_root = self.out / "datasets" / (R2R_DIR if self.fmt == "r2r" else RXR_DIR)
+        (_r2r_files if self.fmt == "r2r" else _rxr_files)(ds_root, self.split_eps)
+        eps = self.split_eps
+        return {
+            "out": str(self.out),
+            "format": self.fmt,
+            "seed": self.seed,
+            "scenes": self.scene_info,
+            "episodes": {s: len(v) for s, v in eps.items()},
+            "trajectories": {s: len({e["trajectory_id"] for e in v}) for s, v in eps.items()},
+            "gt_steps": {
+                s: int(sum(len(t["actions"]) for t in {id(e["traj"]): e["traj"] for e in v}.values()))
+                for s, v in eps.items()
+            },
+            "categories": sorted(self.categories, key=lambda c: MPCAT40_INDEX[c]),
+            "replay_max_location_deviation_m": self.max_dev,
+            "replay_max_final_distance_m": self.max_final,
+            "episodes_dir": str(ds_root),
+            "scenes_dir": str(self.out / "scene_datasets"),
+            "seconds": round(time.perf_counter() - t0, 2),
+        }
+
+
+def _seen_split(k: int, count: int) -> str:
+    """Every 4th path of a seen scene is val_seen (the last one when a scene has 2-3 paths)."""
+    held = k % 4 == 3 or (2 <= count < 4 and k == count - 1)
+    return "val_seen" if held else "train"
+
+
+def _unseen_split(k: int, count: int) -> str:
+    return "val_unseen"
+
+
+def _val_seen_split(k: int, count: int) -> str:
+    return "val_seen"
+
+
 def generate(
     out: Path,
     scenes: int,
@@ -547,10 +658,17 @@ def generate(
     fmt: str,
     progress: bool = True,
     two_storey: int = 0,
+    unseen_scenes: int = 0,
+    val_seen_paths: int = 0,
 ) -> dict[str, Any]:
     """Write the demo scenes and episodes under ``out``; returns a JSON-able summary. The last
     ``two_storey`` scenes are two-storey houses whose paths all take the stairs (the others, and so the
-    default output, are as without it)."""
+    default output, are as without it).
+
+    Larger validation splits without more training data: ``unseen_scenes`` more houses whose
+    ``episodes_per_scene`` paths are all val_unseen, and ``val_seen_paths`` more paths in every seen house,
+    all val_seen. They are drawn from their own seeds after the default houses, so the training episodes
+    and the default validation episodes keep their scenes, paths, texts and ids."""
     if fmt not in ("r2r", "rxr"):
         raise PipelineError(f"--format: expected 'r2r' or 'rxr', got {fmt!r}")
     if scenes < 1 or episodes_per_scene < 1:
@@ -559,104 +677,29 @@ def generate(
         )
     if not 0 <= two_storey <= scenes:
         raise PipelineError(f"--two-storey: expected 0..{scenes} (at most --scenes), got {two_storey}")
+    if unseen_scenes < 0 or val_seen_paths < 0:
+        raise PipelineError(
+            f"--unseen-scenes / --val-seen-paths: expected >= 0, got {unseen_scenes}, {val_seen_paths}"
+        )
     t0 = time.perf_counter()
-    out = Path(out)
-    scene_root = out / "scene_datasets" / "synthetic"
-    scene_root.mkdir(parents=True, exist_ok=True)
-    write_dataset_config(scene_root)
-    names = [f"synth{seed % 1000:03d}_{i:02d}" for i in range(scenes)]
+    w = _Writer(Path(out), seed, fmt)
     n_unseen = scenes // 4 if scenes >= 4 else (1 if scenes >= 2 else 0)
-    order = np.random.default_rng([seed, 7]).permutation(scenes)
-    unseen = {names[int(i)] for i in order[:n_unseen]}
-    split_eps: dict[str, list[dict[str, Any]]] = {s: [] for s in SPLITS}
-    scene_info, categories = [], set()
-    episode_id = 1 if fmt == "r2r" else 0
-    trajectory_id = 1
-    max_dev, max_final = 0.0, 0.0
-    replay_sim = MeshSimulator(_sim_config(fmt))
+    unseen = {int(i) for i in np.random.default_rng([seed, 7]).permutation(scenes)[:n_unseen]}
     from rich.progress import track
 
-    iterator = track(list(enumerate(names)), description="demo scenes") if progress else enumerate(names)
-    for i, name in iterator:
-        rng = np.random.default_rng([seed, i])
-        house = build_house(name, rng, two_storey=i >= scenes - two_storey)
-        scene_dir = scene_root / name
-        stats = write_scene(house, scene_dir)
-        categories.update(stats["categories"])
-        glb = scene_dir / f"{name}.glb"
-        nf = nav_file(glb)
-        nf.unlink(missing_ok=True)
-        nav_sim = MeshSimulator(_sim_config("r2r"))
-        nav_sim.open_scene(glb)
-        nav_sim.navmap(0.0, NAV_AGENT_HEIGHT).save(nf)
-        trajs = _scene_episodes(house, glb, fmt, episodes_per_scene, rng)
-        replay_sim.open_scene(glb)
-        for k, t in enumerate(trajs):
-            dev, final = replay_deviation(replay_sim, t)
-            max_dev, max_final = max(max_dev, dev), max(max_final, final)
-            # Every 4th path of a seen scene is val_seen (the last one when a scene has 2-3 paths).
-            held = k % 4 == 3 or (2 <= len(trajs) < 4 and k == len(trajs) - 1)
-            split = "val_unseen" if name in unseen else ("val_seen" if held else "train")
-            if fmt == "r2r":
-                n_instr = 3 if rng.random() < 0.8 else 2
-                for text in _texts(house, t, rng, n_instr):
-                    split_eps[split].append(
-                        {
-                            "episode_id": episode_id,
-                            "trajectory_id": trajectory_id,
-                            "text": text,
-                            "traj": t,
-                            "scene_id": f"synthetic/{name}/{name}.glb",
-                        }
-                    )
-                    episode_id += 1
-            else:
-                langs = ["en-US", "en-IN", "hi-IN"]
-                for role in ("guide", "follower"):
-                    lang = langs[int(rng.integers(len(langs)))]
-                    text = _hindi(house, t["path"]) if lang == "hi-IN" else _texts(house, t, rng, 1)[0]
-                    split_eps[split].append(
-                        {
-                            "episode_id": episode_id,
-                            "trajectory_id": trajectory_id,
-                            "instruction_id": episode_id,
-                            "text": text,
-                            "traj": t,
-                            "role": role,
-                            "language": lang,
-                            "annotator_id": int(rng.integers(100)),
-                            "edit_distance": round(float(rng.random()), 3),
-                            "scene_id": f"synthetic/{name}/{name}.glb",
-                        }
-                    )
-                    episode_id += 1
-            trajectory_id += 1
-        scene_info.append(
-            {
-                "scene": name,
-                "split": "val_unseen" if name in unseen else "train/val_seen",
-                "trajectories": len(trajs),
-                **{k: v for k, v in stats.items() if k != "categories"},
-                **({"storeys": house.storeys} if house.storeys > 1 else {}),
-            }
-        )
-    ds_root = out / "datasets" / (R2R_DIR if fmt == "r2r" else RXR_DIR)
-    (_r2r_files if fmt == "r2r" else _rxr_files)(ds_root, split_eps)
-    return {
-        "out": str(out),
-        "format": fmt,
-        "seed": seed,
-        "scenes": scene_info,
-        "episodes": {s: len(v) for s, v in split_eps.items()},
-        "trajectories": {s: len({e["trajectory_id"] for e in v}) for s, v in split_eps.items()},
-        "gt_steps": {
-            s: int(sum(len(t["actions"]) for t in {id(e["traj"]): e["traj"] for e in v}.values()))
-            for s, v in split_eps.items()
-        },
-        "categories": sorted(categories, key=lambda c: MPCAT40_INDEX[c]),
-        "replay_max_location_deviation_m": max_dev,
-        "replay_max_final_distance_m": max_final,
-        "episodes_dir": str(ds_root),
-        "scenes_dir": str(out / "scene_datasets"),
-        "seconds": round(time.perf_counter() - t0, 2),
-    }
+    total = scenes + unseen_scenes
+    houses = track(range(total), description="demo scenes") if progress else range(total)
+    seen: list[tuple[int, House, Path]] = []
+    for i in houses:
+        extra = i >= scenes
+        house, glb, rng, stats = w.house(i, two_storey=not extra and i >= scenes - two_storey)
+        held = extra or i in unseen
+        n = w.paths(house, glb, episodes_per_scene, rng, _unseen_split if held else _seen_split)
+        info = {"scene": glb.stem, "split": "val_unseen" if held else "train/val_seen", "trajectories": n}
+        w.scene_info.append({**info, **stats, **({"storeys": house.storeys} if house.storeys > 1 else {})})
+        if not held:
+            seen.append((i, house, glb))
+        if i == scenes - 1 and val_seen_paths:  # after every default house, before the extra ones
+            for j, h, g in seen:
+                w.paths(h, g, val_seen_paths, np.random.default_rng([seed, j, 1]), _val_seen_split)
+    return w.summary(t0)
