@@ -176,6 +176,11 @@ def _print_eval(result: dict[str, Any]) -> None:
 
     policies = result["policies"]
     head, rows = metrics_rows({p: s.get("metrics") or {} for p, s in policies.items()})
+    sr = {p: ((s.get("metrics") or {}).get("ci95") or {}).get("success") for p, s in policies.items()}
+    head = [*head, "SR 95% CI"]
+    rows = [
+        (n, [*c, "-" if sr[n] is None else f"{100 * sr[n][0]:.1f}-{100 * sr[n][1]:.1f}"]) for n, c in rows
+    ]
     title = f"eval {result['split']}, strategy {result['strategy']}: {result['out']}"
     table = Table(title=title)
     for i, name in enumerate(["policy", *head, "evaluated", "skipped"]):
@@ -184,6 +189,11 @@ def _print_eval(result: dict[str, Any]) -> None:
         skipped = sum((s.get("skip_reasons") or {}).values())
         table.add_row(name, *cells, str(s.get("episodes_evaluated", "-")), str(skipped))
     out_console.print(table)
+    if result.get("paired"):
+        from solnav.eval.metrics import paired_table
+
+        out_console.print("differences on the same episodes (95% CI), also in metrics.md:", markup=False)
+        out_console.print(paired_table(result["paired"]), markup=False)
     if result.get("spec_mismatches"):
         out_console.print(f"observation spec keys allowed to differ: {', '.join(result['spec_mismatches'])}")
 

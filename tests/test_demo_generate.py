@@ -249,3 +249,45 @@ def test_cli_demo(tmp_path: Path) -> None:
     assert (tmp_path / "datasets" / "R2R_VLNCE_synthetic" / "train" / "train_gt.json.gz").is_file()
     bad = runner.invoke(app, ["demo", "--out", str(tmp_path), "--scenes", "0"])
     assert bad.exit_code == 2 and "--scenes" in bad.output
+
+
+def _episodes(root: Path, split: str) -> list[dict]:
+    path = root / "datasets" / "R2R_VLNCE_synthetic" / split / f"{split}.json.gz"
+    with gzip.open(path, "rt", encoding="utf-8") as f:
+        return json.load(f)["episodes"]
+
+
+def _gt(root: Path, split: str) -> bytes:
+    return (root / "datasets" / "R2R_VLNCE_synthetic" / split / f"{split}_gt.json.gz").read_bytes()
+
+
+def test_larger_validation_splits_leave_the_training_data_alone(tmp_path: Path) -> None:
+    base = generate(tmp_path / "a", scenes=4, episodes_per_scene=4, seed=2, fmt="r2r", progress=False)
+    more = generate(
+        tmp_path / "b", scenes=4, episodes_per_scene=4, seed=2, fmt="r2r", progress=False,
+        unseen_scenes=2, val_seen_paths=2,
+    )  # fmt: skip
+    assert more["episodes"]["train"] == base["episodes"]["train"]
+    assert more["episodes"]["val_unseen"] > base["episodes"]["val_unseen"]
+    assert more["episodes"]["val_seen"] > base["episodes"]["val_seen"]
+    strip = ("instruction_tokens",)  # the R2R vocabulary grows with the new texts
+    for split in ("train", "val_seen", "val_unseen"):
+        old = _episodes(tmp_path / "a", split)
+        new = _episodes(tmp_path / "b", split)[: len(old)]  # the default episodes come first, unchanged
+        keep = [{k: v for k, v in e.items() if k != "instruction"} for e in old]
+        assert keep == [{k: v for k, v in e.items() if k != "instruction"} for e in new]
+        assert [e["instruction"]["instruction_text"] for e in old] == [
+            e["instruction"]["instruction_text"] for e in new
+        ]
+        assert all(strip[0] in e["instruction"] for e in new)
+    assert _gt(tmp_path / "a", "train") == _gt(tmp_path / "b", "train")
+    a_scenes = {p.name for p in (tmp_path / "a" / "scene_datasets" / "synthetic").iterdir()}
+    b_scenes = {p.name for p in (tmp_path / "b" / "scene_datasets" / "synthetic").iterdir()}
+    assert a_scenes < b_scenes and len(b_scenes - a_scenes) == 2
+    for name in a_scenes - {"mp3d.scene_dataset_config.json"}:
+        glb = tmp_path / "a" / "scene_datasets" / "synthetic" / name / f"{name}.glb"
+        assert glb.read_bytes() == (tmp_path / "b" / glb.relative_to(tmp_path / "a")).read_bytes()
+    extra = {s["scene"]: s["split"] for s in more["scenes"]}
+    assert [extra[n] for n in sorted(b_scenes - a_scenes)] == ["val_unseen", "val_unseen"]
+    ids = [e["episode_id"] for s in ("train", "val_seen", "val_unseen") for e in _episodes(tmp_path / "b", s)]
+    assert len(ids) == len(set(ids))
