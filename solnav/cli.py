@@ -14,6 +14,7 @@ import typer
 from typer.core import TyperGroup
 
 from solnav.pipeline.errors import PipelineError, naming
+from solnav.pipeline.obs.prompt import prompt_styles
 
 _CLICK = sys.modules[typer.BadParameter.__module__]
 """The exceptions of the click that typer parses with (typer >= 0.2x vendors its own copy)."""
@@ -81,7 +82,6 @@ def manifest_help(stage: str) -> str:
     return f"Job manifest (TOML) with {article} \\[{stage}] table."
 
 
-STYLES = ("paper", "solnav_code", "compact")
 ACTIONS = ("gt", "rederive")
 
 
@@ -206,6 +206,11 @@ def _print_eval(result: dict[str, Any]) -> None:
 
     policies = result["policies"]
     head, rows = metrics_rows({p: s.get("metrics") or {} for p, s in policies.items()})
+    sr = {p: ((s.get("metrics") or {}).get("ci95") or {}).get("success") for p, s in policies.items()}
+    head = [*head, "SR 95% CI"]
+    rows = [
+        (n, [*c, "-" if sr[n] is None else f"{100 * sr[n][0]:.1f}-{100 * sr[n][1]:.1f}"]) for n, c in rows
+    ]
     title = f"eval {result['split']}, strategy {result['strategy']}: {result['out']}"
     table = Table(title=title)
     for i, name in enumerate(["policy", *head, "evaluated", "skipped"]):
@@ -214,6 +219,11 @@ def _print_eval(result: dict[str, Any]) -> None:
         skipped = sum((s.get("skip_reasons") or {}).values())
         table.add_row(name, *cells, str(s.get("episodes_evaluated", "-")), str(skipped))
     out_console.print(table)
+    if result.get("paired"):
+        from solnav.eval.metrics import paired_table
+
+        out_console.print("differences on the same episodes (95% CI), also in metrics.md:", markup=False)
+        out_console.print(paired_table(result["paired"]), markup=False)
     if result.get("spec_mismatches"):
         out_console.print(f"observation spec keys allowed to differ: {', '.join(result['spec_mismatches'])}")
 
@@ -302,6 +312,12 @@ def demo(
     two_storey: int = typer.Option(
         0, "--two-storey", help="How many of the houses have two floors and a staircase (paths take it)."
     ),
+    unseen_scenes: int = typer.Option(
+        0, "--unseen-scenes", help="More houses whose paths are all val_unseen (no more training data)."
+    ),
+    val_seen_paths: int = typer.Option(
+        0, "--val-seen-paths", help="More paths per seen house, all val_seen (no more training data)."
+    ),
     as_json: bool = typer.Option(False, "--json"),
 ) -> None:
     """Write synthetic MP3D-format houses and R2R-CE (or RxR-CE) format episodes."""
@@ -310,8 +326,16 @@ def demo(
     _emit(
         _guard(
             lambda: generate(
-                out, scenes, episodes_per_scene, seed, fmt, progress=not as_json, two_storey=two_storey
-            )
+                out,
+                scenes,
+                episodes_per_scene,
+                seed,
+                fmt,
+                progress=not as_json,
+                two_storey=two_storey,
+                unseen_scenes=unseen_scenes,
+                val_seen_paths=val_seen_paths,
+            )  # fmt: skip
         ),
         as_json,
     )
@@ -327,7 +351,7 @@ def prompt(
     style: str | None = typer.Option(
         None,
         "--style",
-        metavar="paper|solnav_code|compact",
+        metavar="|".join(prompt_styles()),
         help="Prompt style (default: the file's config.style, else paper).",
     ),
 ) -> None:
@@ -337,7 +361,7 @@ def prompt(
     def go() -> str:
         from solnav.pipeline.jsonio import read_json
 
-        _choice("--style", style, STYLES)
+        _choice("--style", style, prompt_styles())
         read_json(file, "prompt input")  # malformed or too deeply nested: named here, the one JSON rule
         return prompt_from_json(file, style)
 
@@ -402,10 +426,19 @@ def predict(
         [], "--allow-mismatch", help="An observation spec key allowed to differ (repeatable; recorded)."
     ),
     batch_size: int = typer.Option(16, "--batch-size"),
+    reads: bool = typer.Option(
+        True,
+        "--reads/--no-reads",
+        help="Also score with each prompt part taken from another sample (what the policy reads).",
+    ),
+    reads_limit: int = typer.Option(400, "--reads-limit", help="Seeded samples for the reading report."),
+    seed: int = typer.Option(0, "--seed", help="Seed of the reading report's samples and donors."),
     as_json: bool = typer.Option(False, "--json", help="Print the scores as JSON only."),
 ) -> None:
     """Teacher-forced scores of a checkpoint on a corpus split (step-0 and per-head accuracy, chunk
-    exact match, the majority baseline), with the checkpoint's observation spec."""
+    exact match, the majority baseline), with the checkpoint's observation spec, and what it reads: the
+    step-0 accuracy with each prompt part replaced by another sample's (the trajectories that selected
+    the checkpoint left out)."""
 
     def score() -> dict[str, Any]:
         from solnav.pipeline.corpus import Corpus
@@ -418,8 +451,13 @@ def predict(
         reader = Corpus.open(corpus)
         if split not in reader.splits:
             raise PipelineError(f"{corpus}: --split {split!r} is not among the corpus splits {reader.splits}")
+        if reads_limit < 0:
+            raise PipelineError(f"--reads-limit: expected >= 0, got {reads_limit}")
         policy = Policy.from_pretrained(checkpoint)
-        return policy.score(reader, split, limit=limit, batch_size=batch_size, allow=allow)
+        report = policy.score(reader, split, limit=limit, batch_size=batch_size, allow=allow)
+        if reads:
+            report["reads"] = policy.reads(reader, split, limit=reads_limit, seed=seed, allow=allow)
+        return report
 
     report = _guard(score)
     if as_json:
@@ -431,6 +469,12 @@ def predict(
     brief["majority_step0_accuracy"] = base.get("step0_accuracy")
     brief["majority_chunk_exact_match"] = base.get("chunk_exact_match")
     brief["spec_mismatches_allowed"] = report["spec_mismatches_allowed"]
+    if "reads" in report:
+        from solnav.train.reads import reading_table
+
+        r = report["reads"]
+        brief["reads_samples"] = r["samples"]
+        brief["table"] = "what it reads:\n" + reading_table(r)
     _emit(brief, False)
 
 

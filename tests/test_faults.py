@@ -319,6 +319,15 @@ def test_eval_identity_covers_the_whole_checkpoint_and_the_offline_corpus(
     files = set(_input_files(cfg, "checkpoint", []))
     assert ck / "tokenizer" / "vocab.txt" in files and ck / "checkpoints" / "optimizer.pt" not in files
     assert set((demo_convert / "samples").glob("*.parquet")) <= files
+    swapped = set(_input_files(cfg, "checkpoint:grids_swapped", []))  # an ablation: the same, and
+    assert files <= swapped and set((demo_convert / "frames").glob("*.parquet")) <= swapped  # its donors
+
+
+def test_an_eval_out_with_an_ablation_policy_directory_is_ours(tmp_path: Path) -> None:
+    from solnav.eval.run import check_eval_out
+
+    (tmp_path / "e" / "checkpoint-grids_swapped").mkdir(parents=True)
+    check_eval_out(tmp_path / "e")  # the directory eval.policies ``checkpoint:grids_swapped`` writes
 
 
 # --- 5. one error boundary names the file ------------------------------------------------------------------
