@@ -272,6 +272,12 @@ def demo(
     two_storey: int = typer.Option(
         0, "--two-storey", help="How many of the houses have two floors and a staircase (paths take it)."
     ),
+    mp3d_scale: int = typer.Option(
+        0,
+        "--mp3d-scale",
+        help="How many of the houses (the last ones) are Matterport-scale: 2-3 floors, 18-27 rooms, "
+        "0.6-1M triangles.",
+    ),
     as_json: bool = typer.Option(False, "--json"),
 ) -> None:
     """Write synthetic MP3D-format houses and R2R-CE (or RxR-CE) format episodes."""
@@ -280,7 +286,14 @@ def demo(
     _emit(
         _guard(
             lambda: generate(
-                out, scenes, episodes_per_scene, seed, fmt, progress=not as_json, two_storey=two_storey
+                out,
+                scenes,
+                episodes_per_scene,
+                seed,
+                fmt,
+                progress=not as_json,
+                two_storey=two_storey,
+                mp3d_scale=mp3d_scale,
             )
         ),
         as_json,

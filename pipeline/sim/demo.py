@@ -36,6 +36,7 @@ from solnav.pipeline.obs.semantics import MPCAT40_INDEX
 from solnav.pipeline.sim.base import PRESETS, Pose, SimConfig, quaternion_from_yaw, yaw_from_quaternion
 from solnav.pipeline.sim.follow import dedup_locations, follow_waypoints
 from solnav.pipeline.sim.mesh import LEVEL_TOLERANCE, PLAN_MARGIN, SNAP_DISTANCE, MeshSimulator, nav_file
+from solnav.pipeline.sim.mp3d_scale import DetailedHouse, mp3d_scale_house
 from solnav.pipeline.sim.navmap import NavGrid
 from solnav.pipeline.sim.scene_io import (
     HouseCategory,
@@ -296,7 +297,12 @@ def _stair_instructions(
 def _texts(house: House, traj: dict[str, Any], rng: np.random.Generator, n: int) -> list[str]:
     """The trajectory's templated instructions: over the stairs, or on one floor."""
     make = _stair_instructions if len(traj["path"][0]) == 3 else _instructions
-    return make(house, traj["path"], traj["yaw"], rng, n)
+    return make(_described(house, traj), traj["path"], traj["yaw"], rng, n)
+
+
+def _described(house: House, traj: dict[str, Any]) -> House:
+    """The house an instruction describes: a Matterport-scale house's path is on one of its floors."""
+    return house.storey_view(traj["level"]) if isinstance(house, DetailedHouse) else house
 
 
 def _adjacency(house: House) -> dict[int, set[int]]:
@@ -364,6 +370,14 @@ def _plan_stair_trajectory(
     return None
 
 
+def _floor_cells(sim: MeshSimulator, view: House, level: int) -> tuple[NavGrid, np.ndarray, np.ndarray]:
+    """(planning grid, free cell centres (x, z), room of each in ``view``) of one floor of a house."""
+    plan = sim.nav_grid(level * STOREY, PLAN_RADIUS + PLAN_MARGIN)
+    rr, cc = np.nonzero(plan.ok)
+    cells = plan.origin + (np.stack([cc, rr], axis=1) + 0.5) * plan.cell
+    return plan, cells, view.rooms_at(cells)
+
+
 def _waypoints(path: list[np.ndarray], spacing: float = 2.5) -> list[np.ndarray]:
     """R2R-like reference path: the path's corners plus points so that no gap exceeds ``spacing``."""
     out = [path[0]]
@@ -380,7 +394,17 @@ def _scene_episodes(
     cfg = _sim_config(fmt)
     sim = MeshSimulator(cfg)
     sim.open_scene(glb)
-    if house.storeys > 1:
+    level = 0  # the floor of the path being planned (a Matterport-scale house has 2-3)
+    if isinstance(house, DetailedHouse):  # each path on one floor, any floor
+        views = [house.storey_view(lv) for lv in range(house.storeys)]
+        floors = [_floor_cells(sim, views[lv], lv) for lv in range(house.storeys)]
+
+        def planner() -> list[np.ndarray] | None:
+            nonlocal level
+            level = int(rng.integers(house.storeys))
+            plan, cells, room_of_cell = floors[level]
+            return _plan_trajectory(views[level], plan, rng, cells, room_of_cell)
+    elif house.storeys > 1:
         surface = sim.surface_grid(PLAN_RADIUS + PLAN_MARGIN)
         if surface is None:
             raise PipelineError(f"{glb}: the staircase does not connect the floors")
@@ -410,7 +434,8 @@ def _scene_episodes(
         if path is None:
             continue
         waypoints = _waypoints(path)
-        pts3 = [np.array([p[0], 0.0, p[1]]) if len(p) == 2 else np.asarray(p) for p in waypoints]
+        y = level * STOREY
+        pts3 = [np.array([p[0], y, p[1]]) if len(p) == 2 else np.asarray(p) for p in waypoints]
         yaw = float(rng.uniform(-math.pi, math.pi))
         q = quaternion_from_yaw(yaw)
         start = Pose(pts3[0], yaw_from_quaternion(q))
@@ -430,6 +455,7 @@ def _scene_episodes(
                 "actions": solnav_to_habitat(actions),
                 "forward_steps": sum(1 for a in actions if a == Action.MOVE_FORWARD),
                 "locations": dedup_locations(pts3[0], positions),
+                **({"level": level} if isinstance(house, DetailedHouse) else {}),
             }
         )
     sim.close()
@@ -547,10 +573,13 @@ def generate(
     fmt: str,
     progress: bool = True,
     two_storey: int = 0,
+    mp3d_scale: int = 0,
 ) -> dict[str, Any]:
     """Write the demo scenes and episodes under ``out``; returns a JSON-able summary. The last
-    ``two_storey`` scenes are two-storey houses whose paths all take the stairs (the others, and so the
-    default output, are as without it)."""
+    ``mp3d_scale`` scenes are Matterport-scale houses (:mod:`pipeline.sim.mp3d_scale`: 2-3 floors,
+    18-27 rooms, 0.6-1M triangles; each path on one floor); the ``two_storey`` scenes before them are
+    two-storey houses whose paths all take the stairs (the others, and so the default output, are as
+    without either)."""
     if fmt not in ("r2r", "rxr"):
         raise PipelineError(f"--format: expected 'r2r' or 'rxr', got {fmt!r}")
     if scenes < 1 or episodes_per_scene < 1:
@@ -559,6 +588,10 @@ def generate(
         )
     if not 0 <= two_storey <= scenes:
         raise PipelineError(f"--two-storey: expected 0..{scenes} (at most --scenes), got {two_storey}")
+    if not 0 <= mp3d_scale <= scenes - two_storey:
+        raise PipelineError(
+            f"--mp3d-scale: expected 0..{scenes - two_storey} (--scenes minus --two-storey), got {mp3d_scale}"
+        )
     t0 = time.perf_counter()
     out = Path(out)
     scene_root = out / "scene_datasets" / "synthetic"
@@ -579,7 +612,10 @@ def generate(
     iterator = track(list(enumerate(names)), description="demo scenes") if progress else enumerate(names)
     for i, name in iterator:
         rng = np.random.default_rng([seed, i])
-        house = build_house(name, rng, two_storey=i >= scenes - two_storey)
+        if i >= scenes - mp3d_scale:
+            house = mp3d_scale_house(name, rng)
+        else:
+            house = build_house(name, rng, two_storey=i >= scenes - mp3d_scale - two_storey)
         scene_dir = scene_root / name
         stats = write_scene(house, scene_dir)
         categories.update(stats["categories"])
@@ -614,7 +650,8 @@ def generate(
                 langs = ["en-US", "en-IN", "hi-IN"]
                 for role in ("guide", "follower"):
                     lang = langs[int(rng.integers(len(langs)))]
-                    text = _hindi(house, t["path"]) if lang == "hi-IN" else _texts(house, t, rng, 1)[0]
+                    hindi = lang == "hi-IN"
+                    text = _hindi(_described(house, t), t["path"]) if hindi else _texts(house, t, rng, 1)[0]
                     split_eps[split].append(
                         {
                             "episode_id": episode_id,

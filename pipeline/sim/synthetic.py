@@ -304,7 +304,9 @@ def build_house(name: str, rng: np.random.Generator, two_storey: bool = False) -
     for plan_rooms, plan_doors in ((rooms, doors), (up_rooms, up_doors)):
         first = len(bld.objects)
         for room in plan_rooms:
-            _build_room(bld, room, plan_rooms, plan_doors, xs, zs, stair if room is plan_rooms[0] else None)
+            hole = stair if room is plan_rooms[0] else None
+            holes = {"floor_hole": hole} if room.level else {"ceiling_hole": hole}
+            _build_room(bld, room, plan_rooms, plan_doors, xs, zs, **holes)
         for d in plan_doors:
             _build_door(bld, d)
         # Keep furniture off the stairs, the landing at their top and the approach to their foot.
@@ -437,19 +439,21 @@ def _build_room(
     doors: list[Door],
     xs,
     zs,
-    opening: tuple[float, float, float, float] | None = None,
+    floor_hole: tuple[float, float, float, float] | None = None,
+    ceiling_hole: tuple[float, float, float, float] | None = None,
 ) -> None:
     """Floor, ceiling, walls (doorways cut) and windows of one room, in its storey's floor coordinates;
-    ``opening``: the stairwell, cut from the ceiling on the ground floor and from the floor above it."""
+    ``floor_hole`` / ``ceiling_hole``: a stairwell (x0, z0, x1, z1) cut from the floor (the stairs arrive
+    from below) or from the ceiling (they leave for the floor above)."""
     x0, z0 = room.lo
     x1, z1 = room.hi
     floor = bld.obj("floor", room.index, "floor")
     fc = bld.color(FLOOR_COLORS)
-    for a, b, c, d in _cut((x0, z0, x1, z1), opening if room.level else None):
+    for a, b, c, d in _cut((x0, z0, x1, z1), floor_hole):
         floor.parts.append(_box(a, -0.05, b, c, 0.0, d, fc))
     ceil = bld.obj("ceiling", room.index, "ceiling")
     cc = bld.color(["white", "light_gray", "beige"])
-    for a, b, c, d in _cut((x0, z0, x1, z1), None if room.level else opening):
+    for a, b, c, d in _cut((x0, z0, x1, z1), ceiling_hole):
         ceil.parts.append(_box(a, CEILING, b, c, CEILING + 0.05, d, cc))
     wall = bld.obj("wall", room.index, "wall")
     wc = bld.color(WALL_COLORS)
@@ -470,10 +474,11 @@ def _build_room(
             or (side == "z0" and z0 == zs[0])
             or (side == "z1" and z1 == zs[-1])
         )
-        if exterior and not (opening and side == "z0") and bld.rng.random() < 0.75:
+        stairwell = floor_hole or ceiling_hole
+        if exterior and not (stairwell and side == "z0") and bld.rng.random() < 0.75:
             _window(bld, room, side)
-    if opening is not None and room.level == 0:  # close the wall up to the slab beside the stairwell
-        wall.parts.append(_box(opening[0], CEILING, z0, opening[2], STOREY, z0 + t, wc))
+    if ceiling_hole is not None:  # close the wall up to the slab beside the stairwell
+        wall.parts.append(_box(ceiling_hole[0], CEILING, z0, ceiling_hole[2], STOREY, z0 + t, wc))
 
 
 def _cut(
