@@ -436,12 +436,33 @@ def bench_sop(
 @bench_app.command("render")
 def bench_render(
     scenes: Path | None = typer.Option(None, "--scenes", help="Demo data root (default: generate one)."),
+    curve: bool = typer.Option(
+        False, "--curve", help="Instead: frames/s against triangle count, 2k to 2M (generated houses)."
+    ),
+    sizes: str | None = typer.Option(None, "--sizes", help="--curve points, e.g. 2k,20k,2M (default: all)."),
+    poses: int = typer.Option(40, "--poses", help="--curve: poses per house."),
+    no_habitat: bool = typer.Option(False, "--no-habitat", help="--curve: mesh backend only."),
     as_json: bool = typer.Option(False, "--json"),
 ) -> None:
-    """Mesh backend frames/s (224x224, 640x480, sparse) and sparse-vs-full fidelity."""
+    """Mesh backend frames/s (224x224, 640x480, sparse) and sparse-vs-full fidelity; with --curve, exact
+    frames/s against scene size, mesh vs habitat-sim."""
+    if curve:
+        from solnav.bench.scale import bench_render_curve
+
+        points = [s.strip() for s in sizes.split(",")] if sizes else None
+        _emit(_guard(lambda: bench_render_curve(points, poses, habitat=not no_habitat)), as_json)
+        return
     from solnav.bench.render import bench_render as fn
 
     _emit(_guard(lambda: fn(scenes)), as_json)
+
+
+@bench_app.command("surface")
+def bench_surface(as_json: bool = typer.Option(False, "--json")) -> None:
+    """The walkable surface of a three-floor 50 x 50 m house: build time and memory."""
+    from solnav.bench.scale import bench_surface as fn
+
+    _emit(_guard(fn), as_json)
 
 
 @bench_app.command("conformance")

@@ -1,4 +1,5 @@
-"""Exact full frames by rasterisation: the same hits as one embree ray per pixel centre."""
+"""Exact full frames by rasterisation: the same hits as one embree ray per pixel centre, and culled frames
+equal to frames drawn from every triangle."""
 
 from __future__ import annotations
 
@@ -11,9 +12,10 @@ import numpy as np
 import pytest
 
 from solnav.pipeline.obs.grids import extract_grids
-from solnav.pipeline.sim import mesh as mesh_mod
 from solnav.pipeline.sim.base import Pose, SimConfig, resolve_sim, yaw_from_quaternion
+from solnav.pipeline.sim.culling import MeshBVH, rasterize_culled
 from solnav.pipeline.sim.mesh import MeshSimulator, _Caster
+from solnav.pipeline.sim.mp3d_scale import build_mp3d_house
 from solnav.pipeline.sim.raster import rasterize
 
 
@@ -115,13 +117,67 @@ def test_demo_frames_equal_ray_casting(demo_poses: list[tuple[Path, Pose]]) -> N
     assert same_cells / cells >= 0.99, same_cells / cells
 
 
-def test_large_meshes_are_ray_cast(demo_poses: list[tuple[Path, Pose]], monkeypatch) -> None:
-    """Above RASTER_MAX_FACES the full frame is embree's, pixel for pixel."""
-    glb, pose = demo_poses[3]
+def test_culled_frames_equal_frames_of_every_triangle(demo_poses: list[tuple[Path, Pose]]) -> None:
+    """The default frame (culled: only the triangles the camera can see) is bit for bit the frame drawn
+    from every triangle, on every demo pose, and skips some of the house."""
     sim = MeshSimulator(resolve_sim(SimConfig()))
-    sim.open_scene(glb)
-    sim.place(pose)
-    monkeypatch.setattr(mesh_mod, "RASTER_MAX_FACES", 10)
-    a, b = sim.render_full(), sim.render_raycast()
-    assert np.array_equal(a.depth, b.depth) and np.array_equal(a.semantic, b.semantic)
-    assert np.array_equal(a.rgb, b.rgb)
+    drawn = []
+    for glb, pose in demo_poses:
+        sim.open_scene(glb)
+        sim.place(pose)
+        a = sim.render_full()
+        drawn.append(sim.frame_cost["triangles_drawn"] / len(sim.scene.render.faces))
+        b = sim.render_full(cull=False)
+        assert np.array_equal(a.rgb, b.rgb) and np.array_equal(a.depth, b.depth)
+        assert np.array_equal(a.semantic, b.semantic)
+    assert np.mean(drawn) < 0.6, np.mean(drawn)
+
+
+def _soup(rng: np.random.Generator, n: int) -> tuple[np.ndarray, np.ndarray]:
+    centres = rng.uniform(-4, 4, size=(n, 1, 3))
+    verts = (centres + rng.normal(scale=0.8, size=(n, 3, 3))).reshape(-1, 3)
+    return verts, np.arange(3 * n).reshape(n, 3)
+
+
+def test_culled_hits_equal_on_a_triangle_soup() -> None:
+    """Triangles all around the eye (behind it, crossing the near plane, edge-on, coplanar duplicates
+    that tie exactly): the culled hits equal the full loop's, triangle id, depth and barycentrics."""
+    rng = np.random.default_rng(5)
+    verts, faces = _soup(rng, 400)
+    faces = np.concatenate([faces, faces[:50]])  # exact ties: the lower index must win in both
+    tri = verts[faces]
+    # one leaf holding the triangles in reverse order: the pixel's winner must not depend on the order
+    reverse = MeshBVH(
+        np.ascontiguousarray(tri[::-1]), np.arange(len(faces))[::-1].copy(), tri.min(axis=(0, 1))[None],
+        tri.max(axis=(0, 1))[None], np.array([-1]), np.array([-1]), np.array([0]), np.array([len(faces)]),
+    )  # fmt: skip
+    for k in range(12):
+        bvh = MeshBVH.build(verts, faces, leaf=4) if k % 3 else reverse
+        eye, yaw = rng.uniform(-2, 2, size=3), float(rng.uniform(-math.pi, math.pi))
+        w, h = (64, 48) if k % 2 else (40, 40)
+        f = w / (2 * math.tan(math.radians(79) / 2))
+        ref = rasterize(verts, faces, eye, yaw, w, h, f)
+        got, cost = rasterize_culled(bvh, eye, yaw, w, h, f)
+        for key in ("primID", "tfar", "u", "v"):
+            assert np.array_equal(got[key], ref[key]), (k, key)
+        assert cost["triangles_drawn"] <= len(faces)
+
+
+def test_culling_follows_what_is_visible_in_a_large_house() -> None:
+    """A two-floor house of detailed furniture: the same frames as every triangle, from a fraction of
+    the triangles."""
+    house = build_mp3d_house("big", np.random.default_rng(2), floors=2, cols=2, rows=2, detail=0.1)
+    verts, faces, _, _ = house.mesh()
+    bvh = MeshBVH.build(verts, faces)
+    rng = np.random.default_rng(0)
+    drawn = []
+    for _ in range(8):
+        room = house.rooms[int(rng.integers(len(house.rooms)))]
+        xz = rng.uniform(room.lo + 0.6, room.hi - 0.6)
+        eye = np.array([xz[0], room.y + 1.25, xz[1]])
+        yaw = float(rng.uniform(-math.pi, math.pi))
+        ref = rasterize(verts, faces, eye, yaw, 64, 64, 32.0)
+        got, cost = rasterize_culled(bvh, eye, yaw, 64, 64, 32.0)
+        assert all(np.array_equal(got[k], ref[k]) for k in ref)
+        drawn.append(cost["triangles_drawn"] / len(faces))
+    assert len(faces) > 50_000 and np.mean(drawn) < 0.25, (len(faces), np.mean(drawn))

@@ -26,9 +26,10 @@ import math
 import warnings
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from functools import lru_cache
+from functools import cached_property, lru_cache
 from pathlib import Path
 
+import numba
 import numpy as np
 from embreex import rtcore_scene
 from embreex.mesh_construction import TriangleMesh
@@ -37,6 +38,7 @@ from solnav.pipeline.errors import PipelineError
 from solnav.pipeline.obs.actions import Action
 from solnav.pipeline.obs.semantics import MPCAT40
 from solnav.pipeline.sim.base import Observation, Pose, SimConfig
+from solnav.pipeline.sim.culling import MeshBVH, rasterize_culled
 from solnav.pipeline.sim.navmap import NAV_CELL, NavGrid, NavMap, build_navmap
 from solnav.pipeline.sim.navmesh import navmesh_navmap, navmesh_surface, read_navmesh
 from solnav.pipeline.sim.raster import rasterize
@@ -58,11 +60,6 @@ LEVEL_TOLERANCE = 0.5
 """A position belongs to a floor level when its height is within this of the level's floor."""
 SNAP_DISTANCE = 0.5
 """Geodesic queries move a point this close to the navigable area onto it (habitat snaps to the navmesh)."""
-RASTER_MAX_FACES = 40_000
-"""Full frames of meshes up to this many triangles are rasterised, larger ones ray cast (both exact).
-Rasterising costs per triangle, embree per ray: at 256x256 the two break even near 40k triangles
-(measured on subdivided demo houses: 22k triangles 11 vs 14 ms a frame, 90k 34 vs 21 ms); real MP3D
-houses have several hundred thousand, the demo's about 1,500."""
 
 
 def nav_file(glb: Path) -> Path:
@@ -148,6 +145,16 @@ class MeshScene:
         self.levels.append(lv)
         return lv
 
+    @cached_property
+    def bvh(self) -> MeshBVH:
+        """The render mesh's hierarchy for frustum and occlusion culling (built on the first frame)."""
+        return MeshBVH.build(self.render.vertices, self.render.faces)
+
+    @cached_property
+    def semantic_bvh(self) -> MeshBVH:
+        """The same for the semantic mesh, when it is not the render mesh."""
+        return MeshBVH.build(self.semantic_mesh.vertices, self.semantic_mesh.faces)
+
     def surface(self, agent_height: float) -> Surface:
         """The layered walkable surface of every floor and staircase, from the scene's ``.navmesh`` when it
         has one, else rasterised from the mesh (on first use)."""
@@ -189,6 +196,23 @@ def _stamps(glb: Path) -> tuple[tuple[str, int, int], ...]:
     return tuple((f.name, f.stat().st_size, f.stat().st_mtime_ns) for f in scene_inputs(glb))
 
 
+@numba.njit(cache=True)
+def _pixels_kernel(prim, tfar, sem_prim, flat, flat_rgb, face_cat, lo, hi, depth, rgb, sem, shaded):  # noqa: ANN001  # pragma: no cover
+    """One pass over a frame's hits: z-depth clipped to [lo, hi], the colour of one-colour faces (the
+    others marked in ``shaded``), the category of the semantic triangle; misses stay 0 / black / void.
+    The same values as numpy's masked ``clip`` and gathers, without their temporaries."""
+    for i in range(prim.shape[0]):
+        k = prim[i]
+        if k >= 0:
+            depth[i] = min(max(tfar[i], lo), hi)
+            if flat[k]:
+                rgb[i, 0], rgb[i, 1], rgb[i, 2] = flat_rgb[k, 0], flat_rgb[k, 1], flat_rgb[k, 2]
+            else:
+                shaded[i] = True
+        if sem_prim[i] >= 0:
+            sem[i] = face_cat[sem_prim[i]]
+
+
 def _stratified(n: int, parts: int, k: int) -> np.ndarray:
     """Pixel indices (parts*k,) along one axis: k stratum centres inside each of ``parts`` cells."""
     out = np.empty(parts * k, dtype=np.int64)
@@ -210,6 +234,8 @@ class MeshSimulator:
         self.scene: MeshScene | None = None
         self._position = np.zeros(3)
         self._yaw = 0.0
+        self.frame_cost: dict[str, int] = {}
+        """What the last :meth:`render_full` drew: nodes tested, leaves and triangles drawn (benchmarks)."""
         self._rays_key: object = None
         self._rays: tuple[np.ndarray, np.ndarray, np.ndarray] = (np.zeros(0), np.zeros(0), np.zeros((0, 3)))
 
@@ -420,27 +446,29 @@ class MeshSimulator:
     def render(self) -> Observation:
         return self.render_sparse() if self.config.render == "sparse" else self.render_full()
 
-    def render_full(self) -> Observation:
-        """The exact frame: every pixel centre, rasterised (:mod:`pipeline.sim.raster`) or, for a mesh
-        over :data:`RASTER_MAX_FACES` triangles, ray cast."""
+    def render_full(self, cull: bool = True) -> Observation:
+        """The exact frame: every pixel centre's closest hit, rasterised (:mod:`pipeline.sim.raster`) from
+        the triangles the camera can see (``cull``, :mod:`pipeline.sim.culling`), or from every triangle
+        (the reference, bit for bit the same frame). :attr:`frame_cost` gets what the frame drew."""
         scene = self._require_scene()
         cam = self.config.camera
-        if len(scene.render.faces) > RASTER_MAX_FACES or (
-            scene.sem_caster is not None and len(scene.semantic_mesh.faces) > RASTER_MAX_FACES
-        ):
-            return self.render_raycast()
-        eye = self._eye()
-        focal = self._focal()
-        hit = rasterize(
-            scene.render.vertices, scene.render.faces, eye, self._yaw, cam.width, cam.height, focal
-        )
-        sem_prim = None
+        eye, focal = self._eye(), self._focal()
+        size = (cam.width, cam.height, focal)
+        meshes = [(scene.render, "bvh")]
         if scene.sem_caster is not None:
-            sem = scene.semantic_mesh
-            sem_prim = rasterize(sem.vertices, sem.faces, eye, self._yaw, cam.width, cam.height, focal)[
-                "primID"
-            ]
-        return self._observation(hit, sem_prim, (cam.height, cam.width), sparse=False)
+            meshes.append((scene.semantic_mesh, "semantic_bvh"))
+        hits, cost = [], {"triangles_drawn": 0}
+        for mesh, bvh in meshes:
+            if cull:
+                hit, c = rasterize_culled(getattr(scene, bvh), eye, self._yaw, *size)
+                cost = {k: cost.get(k, 0) + v for k, v in c.items()}
+            else:
+                hit = rasterize(mesh.vertices, mesh.faces, eye, self._yaw, *size)
+                cost["triangles_drawn"] += len(mesh.faces)
+            hits.append(hit)
+        self.frame_cost = cost
+        sem_prim = hits[1]["primID"] if len(hits) > 1 else None
+        return self._observation(hits[0], sem_prim, (cam.height, cam.width), sparse=False)
 
     def render_raycast(self) -> Observation:
         """The exact frame by one embree ray per pixel centre: the reference :meth:`render_full` is checked
@@ -498,16 +526,18 @@ class MeshSimulator:
         scene = self._require_scene()
         cam = self.config.camera
         prim = hit["primID"]
-        ok = prim >= 0
-        depth = np.zeros(len(prim), dtype=np.float32)
-        depth[ok] = np.clip(hit["tfar"][ok], cam.min_depth, cam.max_depth)
-        rgb = np.zeros((len(prim), 3), dtype=np.uint8)
-        rgb[ok] = scene.render.color_at(prim[ok], hit["u"][ok], hit["v"][ok])
-        sem = np.full(len(prim), VOID, dtype=np.int32)
-        if sem_prim is None:
-            sem[ok] = scene.face_category[prim[ok]]
-        else:
-            sem[sem_prim >= 0] = scene.face_category[sem_prim[sem_prim >= 0]]
+        n = len(prim)
+        depth = np.zeros(n, dtype=np.float32)
+        rgb = np.zeros((n, 3), dtype=np.uint8)
+        sem = np.full(n, VOID, dtype=np.int32)
+        flat, flat_rgb = scene.render.flat_faces
+        shaded = np.zeros(n, dtype=np.bool_)
+        _pixels_kernel(
+            prim, hit["tfar"], prim if sem_prim is None else sem_prim, flat, flat_rgb, scene.face_category,
+            float(cam.min_depth), float(cam.max_depth), depth, rgb, sem, shaded,
+        )  # fmt: skip
+        if shaded.any():  # textured or vertex-interpolated faces
+            rgb[shaded] = scene.render.shade(prim[shaded], hit["u"][shaded], hit["v"][shaded])
         return Observation(
             rgb=rgb.reshape(*shape, 3),
             depth=depth.reshape(shape),

@@ -25,6 +25,8 @@ import numpy as np
 NEAR = 1e-4
 """Triangles are clipped at this distance in front of the eye before their bounding box is taken (hits
 closer than this are not rendered; the agent's radius keeps every surface farther)."""
+TILE = 8
+"""Side (pixels) of the screen tiles whose farthest depth the culled renderer keeps (:mod:`culling`)."""
 
 
 @numba.njit(cache=True)
@@ -71,67 +73,80 @@ def _span(a, b, lo, hi):  # noqa: ANN001  # pragma: no cover - compiled
 
 
 @numba.njit(cache=True)
-def raster_kernel(verts, faces, width, height, f, prim, depth, bu, bv):  # noqa: ANN001  # pragma: no cover
-    """Closest hit per pixel centre of every triangle of ``faces`` over camera-frame ``verts`` (x right,
-    y up, looking along -z). Writes ``prim`` (-1: no hit), ``depth`` (z-depth), ``bu``/``bv``.
+def _raster_triangle(p, k, width, height, f, cw, ch, prim, depth, bu, bv, dirty, tiles_x):  # noqa: ANN001  # pragma: no cover
+    """Depth-test triangle ``k`` (camera-frame vertices ``p``, 3x3) at every pixel centre it covers, and
+    mark the :data:`TILE` x :data:`TILE` tiles whose depths it changed in ``dirty`` (``tiles_x`` tiles a
+    row; an empty ``dirty`` marks nothing).
 
+    A pixel takes the hit with the smallest (t, k): the nearest, and on an exact tie the lowest triangle
+    index, whatever order the triangles come in (the order the full loop visits them in gives the same).
     A ray hits with t > 0 exactly when the three barycentric numerators and ``det - u - v`` share the
     sign of ``t``'s numerator; each is linear in the ray's x on a pixel row, so a row's covered columns
     are an interval (solved, widened by a pixel, then each pixel tested exactly)."""
+    r0, r1, c0, c1 = _clipped_bbox(p, NEAR, f, cw, ch, width, height)
+    if r1 < r0 or c1 < c0:
+        return
+    e1x, e1y, e1z = p[1, 0] - p[0, 0], p[1, 1] - p[0, 1], p[1, 2] - p[0, 2]
+    e2x, e2y, e2z = p[2, 0] - p[0, 0], p[2, 1] - p[0, 1], p[2, 2] - p[0, 2]
+    tx, ty, tz = -p[0, 0], -p[0, 1], -p[0, 2]
+    # det = D.(e2 x e1), u = D.(e2 x T) / det, v = D.(T x e1) / det, t = e2.(T x e1) / det.
+    ax, ay, az = e2y * e1z - e2z * e1y, e2z * e1x - e2x * e1z, e2x * e1y - e2y * e1x
+    bx, by, bz = e2y * tz - e2z * ty, e2z * tx - e2x * tz, e2x * ty - e2y * tx
+    qx, qy, qz = ty * e1z - tz * e1y, tz * e1x - tx * e1z, tx * e1y - ty * e1x
+    tn = e2x * qx + e2y * qy + e2z * qz
+    if tn == 0.0:  # the triangle's plane passes through the eye: seen edge-on
+        return
+    sg = 1.0 if tn > 0.0 else -1.0
+    for r in range(r0, r1 + 1):
+        y = -(r - ch) / f
+        # Per row, in x: det = ax x + dr, un = bx x + ur, vn = qx x + vr (D = (x, y, -1)).
+        dr, ur, vr = ay * y - az, by * y - bz, qy * y - qz
+        lo, hi = (c0 - cw) / f, (c1 - cw) / f
+        lo, hi = _span(sg * bx, sg * ur, lo, hi)
+        lo, hi = _span(sg * qx, sg * vr, lo, hi)
+        lo, hi = _span(sg * (ax - bx - qx), sg * (dr - ur - vr), lo, hi)
+        if hi < lo:
+            continue
+        ca = max(int(math.floor(lo * f + cw)) - 1, c0)
+        cb = min(int(math.ceil(hi * f + cw)) + 1, c1)
+        for c in range(ca, cb + 1):
+            x = (c - cw) / f
+            det = ax * x + dr
+            if det == 0.0:
+                continue
+            inv = 1.0 / det
+            t = tn * inv
+            idx = r * width + c
+            if t <= 0.0 or t > depth[idx] or (t == depth[idx] and k >= prim[idx]):
+                continue
+            u = (bx * x + ur) * inv
+            v = (qx * x + vr) * inv
+            if u < 0.0 or v < 0.0 or u + v > 1.0:
+                continue
+            depth[idx] = t
+            prim[idx] = k
+            bu[idx] = u
+            bv[idx] = v
+            if dirty.size:
+                dirty[(r // TILE) * tiles_x + c // TILE] = True
+
+
+@numba.njit(cache=True)
+def raster_kernel(verts, faces, width, height, f, prim, depth, bu, bv):  # noqa: ANN001  # pragma: no cover
+    """Closest hit per pixel centre of every triangle of ``faces`` over camera-frame ``verts`` (x right,
+    y up, looking along -z). Writes ``prim`` (-1: no hit), ``depth`` (z-depth), ``bu``/``bv``."""
     cw = width / 2.0 - 0.5
     ch = height / 2.0 - 0.5
     for i in range(width * height):
         prim[i] = -1
         depth[i] = np.inf
     p = np.empty((3, 3))
+    no_tiles = np.zeros(0, dtype=np.bool_)
     for k in range(faces.shape[0]):
         for j in range(3):
             for q in range(3):
                 p[j, q] = verts[faces[k, j], q]
-        r0, r1, c0, c1 = _clipped_bbox(p, NEAR, f, cw, ch, width, height)
-        if r1 < r0 or c1 < c0:
-            continue
-        e1x, e1y, e1z = p[1, 0] - p[0, 0], p[1, 1] - p[0, 1], p[1, 2] - p[0, 2]
-        e2x, e2y, e2z = p[2, 0] - p[0, 0], p[2, 1] - p[0, 1], p[2, 2] - p[0, 2]
-        tx, ty, tz = -p[0, 0], -p[0, 1], -p[0, 2]
-        # det = D.(e2 x e1), u = D.(e2 x T) / det, v = D.(T x e1) / det, t = e2.(T x e1) / det.
-        ax, ay, az = e2y * e1z - e2z * e1y, e2z * e1x - e2x * e1z, e2x * e1y - e2y * e1x
-        bx, by, bz = e2y * tz - e2z * ty, e2z * tx - e2x * tz, e2x * ty - e2y * tx
-        qx, qy, qz = ty * e1z - tz * e1y, tz * e1x - tx * e1z, tx * e1y - ty * e1x
-        tn = e2x * qx + e2y * qy + e2z * qz
-        if tn == 0.0:  # the triangle's plane passes through the eye: seen edge-on
-            continue
-        sg = 1.0 if tn > 0.0 else -1.0
-        for r in range(r0, r1 + 1):
-            y = -(r - ch) / f
-            # Per row, in x: det = ax x + dr, un = bx x + ur, vn = qx x + vr (D = (x, y, -1)).
-            dr, ur, vr = ay * y - az, by * y - bz, qy * y - qz
-            lo, hi = (c0 - cw) / f, (c1 - cw) / f
-            lo, hi = _span(sg * bx, sg * ur, lo, hi)
-            lo, hi = _span(sg * qx, sg * vr, lo, hi)
-            lo, hi = _span(sg * (ax - bx - qx), sg * (dr - ur - vr), lo, hi)
-            if hi < lo:
-                continue
-            ca = max(int(math.floor(lo * f + cw)) - 1, c0)
-            cb = min(int(math.ceil(hi * f + cw)) + 1, c1)
-            for c in range(ca, cb + 1):
-                x = (c - cw) / f
-                det = ax * x + dr
-                if det == 0.0:
-                    continue
-                inv = 1.0 / det
-                t = tn * inv
-                idx = r * width + c
-                if t <= 0.0 or t >= depth[idx]:
-                    continue
-                u = (bx * x + ur) * inv
-                v = (qx * x + vr) * inv
-                if u < 0.0 or v < 0.0 or u + v > 1.0:
-                    continue
-                depth[idx] = t
-                prim[idx] = k
-                bu[idx] = u
-                bv[idx] = v
+        _raster_triangle(p, k, width, height, f, cw, ch, prim, depth, bu, bv, no_tiles, 0)
 
 
 def camera_frame(vertices: np.ndarray, eye: np.ndarray, yaw: float) -> np.ndarray:

@@ -349,7 +349,7 @@ class RenderMesh:
     """uint8 HxWx3 images."""
 
     @cached_property
-    def _flat(self) -> tuple[np.ndarray, np.ndarray]:
+    def flat_faces(self) -> tuple[np.ndarray, np.ndarray]:
         """(bool (F,): untextured with one colour at all three corners, that colour uint8 (F, 3))."""
         c = self.vertex_colors[self.faces]
         flat = (self.face_texture < 0) & (np.ptp(c, axis=1).max(axis=1) == 0)
@@ -357,16 +357,17 @@ class RenderMesh:
 
     def color_at(self, face: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
         """Unlit colour at barycentrics (u, v) of ``face`` (embree's convention): uint8 (n, 3)."""
-        flat, flat_rgb = self._flat
+        flat, flat_rgb = self.flat_faces
         is_flat = flat[face]
         if is_flat.all():
             return flat_rgb[face]
         out = flat_rgb[face]
         rest = np.flatnonzero(~is_flat)
-        out[rest] = self._shade(face[rest], u[rest], v[rest])
+        out[rest] = self.shade(face[rest], u[rest], v[rest])
         return out
 
-    def _shade(self, face: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    def shade(self, face: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
+        """Colour interpolated from the vertices (times the texel) at barycentrics (u, v) of ``face``."""
         tri = self.faces[face]
         w = np.stack([1.0 - u - v, u, v], axis=1).astype(np.float32)[:, :, None]
         col = (self.vertex_colors[tri] * w).sum(axis=1)
