@@ -23,6 +23,7 @@ from solnav.pipeline.sim.base import yaw_from_quaternion
 
 DatasetKind = Literal["r2r", "rxr"]
 Vec3 = tuple[float, float, float]
+Timed = tuple[str, float | None, float | None]
 
 SCENE_PREFIX = "data/scene_datasets/"
 """Some episode files give ``scene_id`` relative to the repository root; strip it (VLN-CE does too)."""
@@ -52,6 +53,8 @@ class Episode:
     gt_actions: tuple[int, ...] | None
     gt_locations: tuple[Vec3, ...] | None
     source: str
+    timed_instruction: tuple[Timed, ...] | None = None
+    """RxR's ``instruction.timed_instruction``: (word, start, end) per word, times in seconds or None."""
 
 
 @dataclass(frozen=True)
@@ -156,6 +159,29 @@ def _path(value: Any, name: str) -> tuple[Vec3, ...]:
     return tuple(_vec3(p, f"{name}[{i}]") for i, p in enumerate(value))
 
 
+def _timed(value: Any) -> tuple[Timed, ...] | None:
+    """RxR's ``timed_instruction``: a list of ``{word, start_time, end_time}``. A time that is missing or
+    not a finite number (RxR has a few) is None; a malformed list or word is a bad field."""
+    if value is None:
+        return None
+    name = "instruction.timed_instruction"
+    if not isinstance(value, list):
+        raise _EpisodeProblem("bad_field", name, f"expected a list, got {type(value).__name__}")
+    out = []
+    for i, w in enumerate(value):
+        if not isinstance(w, dict) or not isinstance(w.get("word"), str):
+            raise _EpisodeProblem(
+                "bad_field", f"{name}[{i}]", f"expected {{word, start_time, end_time}}, got {w!r}"
+            )
+        times = []
+        for key in ("start_time", "end_time"):
+            t = w.get(key)
+            ok = isinstance(t, (int, float)) and not isinstance(t, bool) and math.isfinite(t)
+            times.append(float(t) if ok else None)
+        out.append((w["word"], times[0], times[1]))
+    return tuple(out)
+
+
 def _require(rec: dict[str, Any], key: str) -> Any:
     if key not in rec or rec[key] is None:
         raise _EpisodeProblem("missing_field", key, "required field is missing")
@@ -232,6 +258,7 @@ def _parse_episode(
         raise _EpisodeProblem("empty_instruction", "instruction.instruction_text", "empty instruction")
     language = str(instr.get("language") or "en-US")
     iid = str(instr["instruction_id"]) if instr.get("instruction_id") is not None else eid
+    timed = _timed(instr.get("timed_instruction"))
     scene_path = scenes(scene_id)
 
     actions = locations = None
@@ -274,6 +301,7 @@ def _parse_episode(
         gt_actions=actions,
         gt_locations=locations,
         source=source,
+        timed_instruction=timed,
     )
 
 

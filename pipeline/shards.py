@@ -80,6 +80,27 @@ SAMPLES_SCHEMA = pa.schema(
 )
 
 
+TIMED_INSTRUCTION = pa.field(
+    "timed_instruction",
+    pa.list_(
+        pa.struct(
+            [
+                pa.field("word", pa.string()),
+                pa.field("start_time", pa.float64()),
+                pa.field("end_time", pa.float64()),
+            ]
+        )
+    ),
+)
+"""RxR-CE's word timings of a sample's instruction (seconds into the guide's narration; null where the
+source has none): an extra ``samples/`` column of RxR-CE corpora, for sub-instruction alignment."""
+
+
+def with_timed_instruction(schema: pa.Schema) -> pa.Schema:
+    """``schema`` plus the :data:`TIMED_INSTRUCTION` column (its metadata kept)."""
+    return schema.append(TIMED_INSTRUCTION).with_metadata(schema.metadata)
+
+
 @dataclass(frozen=True)
 class WriterOptions:
     """Fixed Parquet writer settings (part of the job config, so they key resumability).

@@ -48,6 +48,7 @@ from solnav.pipeline.shards import (
     CARD_LICENSE,
     SAMPLES_SCHEMA,
     SCHEMA_VERSION,
+    TIMED_INSTRUCTION,
     ShardInfo,
     ShardWriter,
     WriterOptions,
@@ -61,6 +62,7 @@ from solnav.pipeline.shards import (
     shard_schemas,
     size_category,
     validate_schema,
+    with_timed_instruction,
     write_json_atomic,
     write_manifest,
     write_record,
@@ -292,6 +294,8 @@ class _Deriver:
                     "instruction_id": f"{row['instruction_id']}#p{k}",
                     "instruction": text,
                     "instruction_source": self.source,
+                    # the narration's word timings are the original instruction's, not a paraphrase's
+                    **({"timed_instruction": None} if "timed_instruction" in base else {}),
                     "prompt": template.replace(_SENTINEL, text) if template is not None else None,
                 }
             )
@@ -347,13 +351,16 @@ def augment_shard(task: ShardTask, tick: Any) -> dict[str, Any]:
     deriver = _Deriver(task.cfg, task.prompt_cfg, task.corpus, store, task.variants, task.source)
     shard, out, chash, augment = task.shard, task.out, task.job_hash, task.augment
     counts = _ShardCounts()
-    writer = ShardWriter(out, shard.rel, AUGMENTED_SAMPLES_SCHEMA, deriver.cfg.parquet)
+    timed = TIMED_INSTRUCTION.name in pq.read_schema(shard.path).names  # an RxR-CE corpus
+    schema = with_timed_instruction(AUGMENTED_SAMPLES_SCHEMA) if timed else AUGMENTED_SAMPLES_SCHEMA
+    columns = SAMPLES_SCHEMA.names + ([TIMED_INSTRUCTION.name] if timed else [])
+    writer = ShardWriter(out, shard.rel, schema, deriver.cfg.parquet)
     try:
-        for group in task.corpus.sample_groups(shard.path, SAMPLES_SCHEMA.names):
+        for group in task.corpus.sample_groups(shard.path, columns):
             rows: list[dict[str, Any]] = []
             for row in group:
                 rows += deriver.rows(row, augment, counts, shard.path)
-            writer.write(pa.Table.from_pylist(rows, schema=AUGMENTED_SAMPLES_SCHEMA))
+            writer.write(pa.Table.from_pylist(rows, schema=schema))
             tick(len(group))
         info = writer.close()
     except BaseException:

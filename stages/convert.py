@@ -47,6 +47,7 @@ from solnav.pipeline.shards import (
     shard_name,
     shard_schemas,
     size_category,
+    with_timed_instruction,
     write_manifest,
     write_record,
     write_text_atomic,
@@ -493,7 +494,25 @@ def _samples_table(traj: Trajectory, rep: Replay, cfg: ConvertConfig) -> tuple[p
             "prompt_style": [cfg.prompt.style] * rows,
         }
     )
-    return table.cast(SAMPLES_SCHEMA), time.perf_counter() - t0
+    if cfg.dataset == "rxr":
+        table = table.append_column("timed_instruction", _timed_column(traj, n))
+    return table.cast(samples_schema(cfg)), time.perf_counter() - t0
+
+
+def samples_schema(cfg: ConvertConfig) -> pa.Schema:
+    """The samples shards' schema: RxR-CE corpora add the instructions' word timings."""
+    return with_timed_instruction(SAMPLES_SCHEMA) if cfg.dataset == "rxr" else SAMPLES_SCHEMA
+
+
+def _timed_column(traj: Trajectory, steps: int) -> pa.Array:
+    """Each sample's ``timed_instruction`` (its episode's, repeated over the steps; null if none)."""
+    rows: list[list[dict[str, Any]] | None] = []
+    for ep in traj.episodes:
+        words = None
+        if ep.timed_instruction is not None:
+            words = [{"word": w, "start_time": a, "end_time": b} for w, a, b in ep.timed_instruction]
+        rows += [words] * steps
+    return pa.array(rows, with_timed_instruction(SAMPLES_SCHEMA).field("timed_instruction").type)
 
 
 def _color_table(cfg: ConvertConfig) -> Any:
@@ -515,7 +534,7 @@ def convert_shard(task: ShardTask, tick: Any) -> dict[str, Any]:
     color_table = _color_table(cfg)
     name = shard_name(task.split, task.index, task.count)
     fw = ShardWriter(task.out, f"frames/{name}", frames_schema(cfg.resolutions), cfg.parquet)
-    sw = ShardWriter(task.out, f"samples/{name}", SAMPLES_SCHEMA, cfg.parquet)
+    sw = ShardWriter(task.out, f"samples/{name}", samples_schema(cfg), cfg.parquet)
     timing: Counter[str] = Counter()
     accounting: list[dict[str, Any]] = []
     frames = 0

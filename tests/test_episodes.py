@@ -101,6 +101,29 @@ def test_rxr_roles_languages_and_string_ids(tmp_path: Path, scenes: Path) -> Non
     assert len(both.files) == 4
 
 
+def test_rxr_timed_instruction_is_kept(tmp_path: Path, scenes: Path) -> None:
+    """RxR's word timings come through as (word, start, end); a missing or non-finite time is None; a
+    malformed list skips the episode naming the field."""
+    root = tmp_path / "RxR"
+    timed = [
+        {"word": "go", "start_time": 0.5, "end_time": 0.9},
+        {"word": "left", "start_time": float("nan"), "end_time": 1.4},
+        {"word": "now"},
+    ]
+    good = {"instruction_text": "go left now", "language": "en-US", "timed_instruction": timed}
+    bad = {"instruction_text": "go", "language": "en-US", "timed_instruction": [{"start_time": 1.0}]}
+    plain = {"instruction_text": "go", "language": "en-US"}
+    eps = [_episode("a", instruction=good), _episode("b", instruction=bad), _episode("c", instruction=plain)]
+    _write(root / "train" / "train_guide.json.gz", {"episodes": eps})
+    _write(root / "train" / "train_guide_gt.json.gz", {"a": _gt(), "b": _gt(), "c": _gt()})
+    got = read_split("rxr", root, "train", scenes)
+    by_id = {e.episode_id: e for e in got.episodes}
+    assert by_id["a"].timed_instruction == (("go", 0.5, 0.9), ("left", None, 1.4), ("now", None, None))
+    assert by_id["c"].timed_instruction is None
+    assert [(s.episode_id, s.reason) for s in got.skipped] == [("b", "bad_field")]
+    assert "instruction.timed_instruction[0]" in got.skipped[0].detail
+
+
 def test_truncated_gzip_is_a_clear_error(tmp_path: Path, scenes: Path) -> None:
     root = _r2r(tmp_path, [_episode(1)], {"1": _gt()})
     f = root / "train" / "train.json.gz"
