@@ -172,15 +172,20 @@ class TrainConfig:
 
 
 def precision_flags(precision: str) -> dict[str, bool]:
-    """The ``bf16`` / ``fp16`` flags of TrainingArguments for ``train.precision``."""
+    """The ``bf16`` / ``fp16`` (and, for bf16 on a CPU, ``use_cpu``) flags of TrainingArguments for
+    ``train.precision``. bf16 runs on a CPU where torch computes in it (autocast); fp16 needs a GPU."""
     import torch
+    from transformers.utils import is_torch_bf16_available_on_device
 
     cuda = torch.cuda.is_available()
     if precision == "auto":
         precision = ("bf16" if torch.cuda.is_bf16_supported() else "fp16") if cuda else "fp32"
-    if precision in ("bf16", "fp16") and not cuda:
-        raise PipelineError(f"train.precision: {precision!r} needs a GPU; none is visible (use 'fp32')")
-    return {"bf16": precision == "bf16", "fp16": precision == "fp16"}
+    if precision == "fp16" and not cuda:
+        raise PipelineError("train.precision: 'fp16' needs a GPU; none is visible (use 'bf16' or 'fp32')")
+    if precision == "bf16" and not cuda and not is_torch_bf16_available_on_device("cpu"):
+        raise PipelineError("train.precision: 'bf16': no GPU is visible and torch has no bf16 on this CPU")
+    cpu_bf16 = {"use_cpu": True} if precision == "bf16" and not cuda else {}  # transformers asks for it
+    return {"bf16": precision == "bf16", "fp16": precision == "fp16", **cpu_bf16}
 
 
 def training_arguments(**kwargs: Any) -> Any:
@@ -433,7 +438,7 @@ def _selection(
     return train_ds, selection_ds, record
 
 
-def _arguments(cfg: TrainConfig, train_samples: int, progress: bool) -> Any:
+def _arguments(cfg: TrainConfig, train_samples: int, progress: bool, precision: dict[str, bool]) -> Any:
     """TrainingArguments: evaluate and checkpoint every ``eval_steps``, keep the best by step-0 accuracy."""
     import torch
 
@@ -469,7 +474,7 @@ def _arguments(cfg: TrainConfig, train_samples: int, progress: bool) -> Any:
         remove_unused_columns=False,
         report_to="none",
         disable_tqdm=not progress,
-        **precision_flags(cfg.precision),
+        **precision,
     )
 
 
@@ -581,10 +586,11 @@ def _train(cfg: TrainConfig, chash: str, progress: bool, callbacks: list[Any]) -
 
     console = _console(progress)
     out = Path(cfg.out)
+    precision = precision_flags(cfg.precision)  # refused before any work, not after the token statistics
     prep = _prepare(cfg, console)
     for warning in prep.selection["warnings"]:
         logging.getLogger(f"{LOGGER}.train").warning("%s", warning)
-    args = _arguments(cfg, len(prep.train_set), progress)
+    args = _arguments(cfg, len(prep.train_set), progress, precision)
     spec = checkpoint_spec(prep.corpora, prep.prompt, prep.noise)
     resolved = public(_resolved(cfg, chash, prep), out)  # published: no absolute path
     trainer = _trainer(cfg, prep, args, progress, callbacks)
