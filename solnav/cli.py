@@ -457,6 +457,45 @@ def bench_render(
     _emit(_guard(lambda: fn(scenes)), as_json)
 
 
+@bench_app.command("train")
+def bench_train(
+    layouts: str = typer.Option("paper,compact", "--layouts", help="Prompt layouts: paper, compact."),
+    attention: str = typer.Option("sdpa,eager", "--attention", help="Attention implementations."),
+    checkpointing: str = typer.Option("off,on", "--checkpointing", help="Gradient checkpointing: off, on."),
+    batch: int = typer.Option(0, "--batch", help="Samples a step (0: 8 on a GPU, 1 on a CPU)."),
+    steps: int = typer.Option(0, "--steps", help="Timed steps (0: 10 on a GPU, 2 on a CPU)."),
+    warmup: int = typer.Option(1, "--warmup", help="Untimed steps first."),
+    device: str = typer.Option("auto", "--device", help="auto, cpu, cuda."),
+    dtype: str = typer.Option("auto", "--dtype", help="auto (bf16 on a GPU, fp32 on a CPU), bf16, fp32."),
+    layers: int = typer.Option(0, "--layers", help="Fewer layers than the real 28 (quick checks only)."),
+    max_memory_gib: float = typer.Option(0.0, "--max-memory-gib", help="Skip larger (0: 7 on a CPU)."),
+    steps_per_episode: float = typer.Option(56.0, "--steps-per-episode", help="R2R-CE samples an episode."),
+    mfu: float = typer.Option(0.35, "--mfu", help="CPU runs: assumed share of the GPU's peak."),
+    as_json: bool = typer.Option(False, "--json"),
+) -> None:
+    """Qwen3-Embedding-0.6B (random weights) LoRA training: samples/s, tokens/s, peak memory per layout,
+    attention and checkpointing; GPU-hours of the paper's 10 R2R-CE epochs."""
+    from solnav.bench.train import bench_train as fn
+
+    def go() -> Any:
+        marks = [s.strip() for s in checkpointing.split(",")]
+        bad = [m for m in marks if m not in ("on", "off")]
+        if bad:
+            raise PipelineError(f"--checkpointing: expected on, off, got {bad[0]!r}")
+        lays = tuple(s.strip() for s in layouts.split(","))
+        atts = tuple(s.strip() for s in attention.split(","))
+        for opt, got, ok in (("--layouts", lays, STYLES), ("--attention", atts, ("sdpa", "eager"))):
+            for value in got:
+                _choice(opt, value, ok)
+        _choice("--dtype", dtype, ("auto", "bf16", "fp32"))
+        return fn(
+            lays, atts, tuple(m == "on" for m in marks), batch, steps, warmup, device, dtype, layers,
+            max_memory_gib, steps_per_episode, mfu,
+        )  # fmt: skip
+
+    _emit(_guard(go), as_json)
+
+
 @bench_app.command("surface")
 def bench_surface(as_json: bool = typer.Option(False, "--json")) -> None:
     """The walkable surface of a three-floor 50 x 50 m house: build time and memory."""

@@ -292,9 +292,30 @@ def build_policy(
     """A trainable PEFT model: LoRA on the backbone's attention, heads trained in full and saved with it.
 
     The heads are initialised from ``seed`` so the same config builds the same starting point."""
+    return wrap_policy(
+        load_backbone(source), pooling=pooling, head=head, head_hidden=head_hidden, head_dropout=head_dropout,
+        lora_r=lora_r, lora_alpha=lora_alpha, lora_dropout=lora_dropout, target_modules=target_modules,
+        lora_layers=lora_layers, seed=seed,
+    )  # fmt: skip
+
+
+def wrap_policy(
+    backbone: nn.Module,
+    *,
+    pooling: str,
+    head: str,
+    head_hidden: int = 0,
+    head_dropout: float = 0.1,
+    lora_r: int = 16,
+    lora_alpha: int = 32,
+    lora_dropout: float = 0.05,
+    target_modules: Sequence[str] = (),
+    lora_layers: Sequence[int] = (),
+    seed: int = 0,
+) -> Any:
+    """:func:`build_policy` on an encoder already built (``pipeline bench train`` builds it from a config)."""
     from peft import LoraConfig, get_peft_model
 
-    backbone = load_backbone(source)
     hidden = int(backbone.config.hidden_size)
     torch.manual_seed(seed)
     policy = SolNavPolicy(
