@@ -471,6 +471,7 @@ def bench_train(
     max_memory_gib: float = typer.Option(0.0, "--max-memory-gib", help="Skip larger (0: 7 on a CPU)."),
     steps_per_episode: float = typer.Option(56.0, "--steps-per-episode", help="R2R-CE samples an episode."),
     mfu: float = typer.Option(0.35, "--mfu", help="CPU runs: assumed share of the GPU's peak."),
+    timeout: float = typer.Option(3600.0, "--timeout", help="Seconds one configuration may take."),
     as_json: bool = typer.Option(False, "--json"),
 ) -> None:
     """Qwen3-Embedding-0.6B (random weights) LoRA training: samples/s, tokens/s, peak memory per layout,
@@ -490,7 +491,7 @@ def bench_train(
         _choice("--dtype", dtype, ("auto", "bf16", "fp32"))
         return fn(
             lays, atts, tuple(m == "on" for m in marks), batch, steps, warmup, device, dtype, layers,
-            max_memory_gib, steps_per_episode, mfu,
+            max_memory_gib, steps_per_episode, mfu, timeout,
         )  # fmt: skip
 
     _emit(_guard(go), as_json)

@@ -27,8 +27,9 @@ COLORS = ("gray", "light_gray", "yellow", "brown")
 RULE = {"door": 3, "floor": 3, "wall": 1, "chair": 2, "table": 3}
 
 
-def tiny_bert(path: Path, seed: int = 0) -> Path:
-    """A randomly initialised 2-layer BERT with the packaged MiniLM tokenizer, saved to ``path``."""
+def tiny_bert(path: Path, seed: int = 0, **overrides: float) -> Path:
+    """A randomly initialised 2-layer BERT with the packaged MiniLM tokenizer, saved to ``path``
+    (``overrides``: other ``BertConfig`` values, e.g. no dropout)."""
     import torch
     from transformers import AutoTokenizer, BertConfig, BertModel
 
@@ -42,6 +43,7 @@ def tiny_bert(path: Path, seed: int = 0) -> Path:
         num_attention_heads=2,
         intermediate_size=64,
         max_position_embeddings=256,
+        **overrides,
     )
     torch.manual_seed(seed)
     BertModel(cfg).save_pretrained(str(path))

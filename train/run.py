@@ -18,8 +18,8 @@ import json
 import logging
 import os
 import time
-from collections.abc import Sequence
-from contextlib import nullcontext
+from collections.abc import Iterator, Sequence
+from contextlib import ExitStack, contextmanager, nullcontext
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -330,7 +330,8 @@ def _prepare(cfg: TrainConfig, console: Any) -> _Prepared:
 
     source = resolve_model_source(cfg.model)
     tokenizer = load_tokenizer(source, cfg.pooling)
-    cache = Path(cfg.out) / ".cache"
+    # only rank 0 writes the out dir: other ranks of a multi-process run use datasets' own cache
+    cache = Path(cfg.out) / ".cache" if os.environ.get("RANK", "0") == "0" else None
     corpora = open_corpora(cfg.data)
     splits = [cfg.train_split, *cfg.eval_splits]
     train_ds = load_samples(corpora, cfg.train_split, cache)
@@ -563,10 +564,11 @@ def run(
     cfg: TrainConfig, *, progress: bool = True, callbacks: list[Any] | None = None, wait: bool = False
 ) -> dict[str, Any]:
     """Train, select the best checkpoint, save it, score it; returns the summary (also in metrics.json).
-    The out dir is locked for the run (the main process of a multi-GPU run holds the lock)."""
+    The out dir is locked for the run: in a multi-process run (``accelerate launch``, ``torchrun``) rank 0
+    holds the lock and every rank stops with its refusal; rank 0 releases it after every rank is done."""
     chash = config_hash(cfg)
     main = os.environ.get("RANK", "0") == "0"
-    with out_dir_lock(Path(cfg.out), wait=wait) if main else nullcontext():
+    with _locked(Path(cfg.out), wait, main):
         done = _finished(cfg, chash)
         if done is not None:
             return done
@@ -579,6 +581,35 @@ def run(
                     "train: %d steps, val step-0 accuracy %s", summary["steps"], summary["val_step0_accuracy"]
                 )
             return summary
+
+
+@contextmanager
+def _locked(out: Path, wait: bool, main: bool) -> Iterator[None]:
+    """The out-dir lock, held by rank 0. In a multi-process run every rank waits for rank 0's outcome:
+    refused, every rank raises the same error (rather than waiting in a collective for a rank 0 that is
+    gone); granted, rank 0 keeps it until every rank has finished."""
+    if int(os.environ.get("WORLD_SIZE", "1")) < 2:
+        with out_dir_lock(out, wait=wait):
+            yield
+        return
+    import torch.distributed as dist
+    from accelerate import PartialState
+
+    PartialState()  # the process group Trainer uses (gloo on CPUs, nccl on GPUs)
+    with ExitStack() as stack:
+        refusal = [None]
+        if main:
+            try:
+                stack.enter_context(out_dir_lock(out, wait=wait))
+            except PipelineError as exc:
+                refusal = [str(exc)]
+        dist.broadcast_object_list(refusal, src=0)
+        if refusal[0] is not None:
+            raise PipelineError(refusal[0])
+        try:
+            yield
+        finally:
+            dist.barrier()
 
 
 def _train(cfg: TrainConfig, chash: str, progress: bool, callbacks: list[Any]) -> dict[str, Any]:

@@ -112,7 +112,8 @@ def _one(spec: dict[str, Any]) -> dict[str, Any]:
     overrides = {"num_hidden_layers": spec["layers"]} if spec.get("layers") else {}
     cfg = qwen3_config(**overrides)
     torch.manual_seed(0)
-    backbone = Qwen3Model._from_config(cfg, attn_implementation=spec["attention"])
+    with device:  # initialised where it runs (a 0.6B model initialises in seconds on a GPU)
+        backbone = Qwen3Model._from_config(cfg, attn_implementation=spec["attention"])
     model = wrap_policy(backbone, pooling="last_token", head="linear").to(device)
     if spec["checkpointing"]:
         model.base_model.model.activation_checkpointing_enable({"use_reentrant": False})
