@@ -61,3 +61,8 @@ def test_rxr_manifest_converts_the_rxr_demo(tmp_path: Path) -> None:
         f"select list_distinct(flatten(list(actions))) from read_parquet('{out}/samples/*.parquet')"
     )
     assert set(acts.fetchall()[0][0]) <= {0, 1, 2, 3}
+    timed = duckdb.sql(
+        f"select instruction, timed_instruction from read_parquet('{out}/samples/*.parquet')"
+    ).fetchall()
+    assert timed and all([w["word"] for w in words] == text.split() for text, words in timed)
+    assert all(w["start_time"] is not None for _, words in timed[:20] for w in words)
