@@ -36,6 +36,9 @@ SWEEP_STEP = 0.1
 """Vertical spacing (m) of the horizontal rays that find walls, risers and door leaves in the body slab."""
 SWEEP_BATCH = 16
 """Sweep heights cast together (bounds the memory of the marks on large scenes)."""
+DOWN_RAYS = 65_536
+"""Downward rays cast together (whole grid rows): bounds the memory of their hits on large scenes (a
+three-floor 50 x 50 m house held 1.5 GiB of them at once)."""
 MERGE = 0.02
 """Hits this close vertically are one surface (coincident faces of touching boxes)."""
 FLOOR_LINK_RISE = 1.0
@@ -241,14 +244,17 @@ def build_surface(
     lo, hi = (np.asarray(b, dtype=np.float64) for b in bounds)
     origin, xs, zs = grid_layout(lo, hi, cell)
     rows, cols = len(zs), len(xs)
-    gx, gz = np.meshgrid(xs, zs)
-    o = np.stack([gx.ravel(), np.full(gx.size, hi[1] + 1.0), gz.ravel()], axis=1)
-    ray, pts, nrm = multi_hits(cast, o, np.array([0.0, -1.0, 0.0]))
-    ny = np.abs(nrm[:, 1]) / np.maximum(np.linalg.norm(nrm, axis=1), 1e-12)
-    walk = ny >= math.cos(math.radians(max_slope_deg)) - 1e-6
-    order = np.lexsort((-pts[:, 1], ray))
     spans = np.full((MAX_LAYERS, rows * cols), np.nan)
-    _span_kernel(ray[order], pts[order, 1], walk[order], float(agent_height), MERGE, spans)
+    band = max(1, DOWN_RAYS // cols)
+    for r0 in range(0, rows, band):  # a band of rows at a time: every hit of a ray is held at once
+        gx, gz = np.meshgrid(xs, zs[r0 : r0 + band])
+        o = np.stack([gx.ravel(), np.full(gx.size, hi[1] + 1.0), gz.ravel()], axis=1)
+        ray, pts, nrm = multi_hits(cast, o, np.array([0.0, -1.0, 0.0]))
+        ny = np.abs(nrm[:, 1]) / np.maximum(np.linalg.norm(nrm, axis=1), 1e-12)
+        walk = ny >= math.cos(math.radians(max_slope_deg)) - 1e-6
+        order = np.lexsort((-pts[:, 1], ray))
+        part = spans[:, r0 * cols : r0 * cols + gx.size]  # a view: the kernel fills spans
+        _span_kernel(ray[order], pts[order, 1], walk[order], float(agent_height), MERGE, part)
     # float32 ray hits put a floor at y = 0 some 1e-7 m off; heights are kept to 0.1 mm (+ 0.0: no -0.0)
     spans = np.round(spans.reshape(MAX_LAYERS, rows, cols), 4) + 0.0
 
