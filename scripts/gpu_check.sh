@@ -21,6 +21,8 @@ cd "$(dirname "$0")/.."
 export HF_HUB_OFFLINE=1 TRANSFORMERS_OFFLINE=1 RAY_USAGE_STATS_ENABLED=0 TOKENIZERS_PARALLELISM=false
 OUT=${1:-out/gpu_check}
 DRY=${GPU_CHECK_DRY:-}
+# GPU_CHECK_LIMIT_SCALE stretches every limit (a dry run on a slow or shared CPU: 10 by default there)
+SCALE=${GPU_CHECK_LIMIT_SCALE:-$([ -n "$DRY" ] && echo 10 || echo 1)}
 rm -rf "$OUT" && mkdir -p "$OUT"
 : > "$OUT/steps.tsv"
 T0=$(date +%s)
@@ -30,7 +32,7 @@ step() {
     local name=$1 limit=$2 start rc
     shift 2
     start=$(date +%s)
-    timeout --kill-after=10 "$limit" "$@" > "$OUT/$name.json" 2> "$OUT/$name.log"
+    timeout --kill-after=10 "$((limit * SCALE))" "$@" > "$OUT/$name.json" 2> "$OUT/$name.log"
     rc=$?
     printf '%s\t%s\t%s\n' "$name" "$rc" "$(($(date +%s) - start))" >> "$OUT/steps.tsv"
 }
@@ -55,9 +57,9 @@ EOF
 
 # CPU work for the training step, in the background while the GPU benchmark runs
 (
-    timeout 100 pipeline demo --out "$OUT/demo" --scenes 3 --episodes-per-scene 4 --json \
+    timeout $((100 * SCALE)) pipeline demo --out "$OUT/demo" --scenes 3 --episodes-per-scene 4 --json \
         > "$OUT/demo.json" 2> "$OUT/demo.log" &&
-    timeout 100 pipeline run convert manifests/demo.toml -j 4 --json \
+    timeout $((100 * SCALE)) pipeline run convert manifests/demo.toml -j 4 --json \
         --set "convert.episodes=\"$OUT/demo/datasets/R2R_VLNCE_synthetic\"" \
         --set "convert.scenes=\"$OUT/demo/scene_datasets\"" --set "convert.out=\"$OUT/convert\"" \
         > "$OUT/convert.json" 2> "$OUT/convert.log"
@@ -65,7 +67,7 @@ EOF
 ) &
 PREP=$!
 (
-    timeout 200 python -m solnav.train.qwen "$OUT/qwen3-0.6b-random" "${MODEL[@]}" > "$OUT/model.log" 2>&1
+    timeout $((200 * SCALE)) python -m solnav.train.qwen "$OUT/qwen3-0.6b-random" "${MODEL[@]}" > "$OUT/model.log" 2>&1
     echo "model $?" > "$OUT/model.rc"
 ) &
 MODELJOB=$!
