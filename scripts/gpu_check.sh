@@ -84,8 +84,8 @@ step train 120 pipeline run train manifests/demo.toml --json \
     --set 'train.length_stats_samples=32' --set 'train.logging_steps=5'
 
 if python -c "import habitat_sim" 2> /dev/null; then
-    step doctor 30 pipeline doctor --json
-    step habitat 80 pipeline bench render --curve --sizes "$SIZES" --poses "$POSES" --json
+    step doctor 40 pipeline doctor --json
+    step habitat 70 pipeline bench render --curve --sizes "$SIZES" --poses "$POSES" --json
 else
     printf 'habitat\tskipped: habitat-sim not importable\t0\n' >> "$OUT/steps.tsv"
 fi
