@@ -161,8 +161,9 @@ class Surface:
             src.append(a)
             dst.append(b)
         n = int(walk.sum())
-        s, d = np.concatenate(src), np.concatenate(dst)
-        graph = csr_matrix((np.ones(len(s)), (s, d)), shape=(n, n))
+        # structure only: int32 indices and one-byte entries (a 50 x 50 m three-floor house has 13M links)
+        s, d = np.concatenate(src).astype(np.int32), np.concatenate(dst).astype(np.int32)
+        graph = csr_matrix((np.ones(len(s), dtype=np.int8), (s, d)), shape=(n, n))
         _, labels = connected_components(graph, directed=False)
         return index, labels
 
