@@ -278,6 +278,12 @@ def demo(
     val_seen_paths: int = typer.Option(
         0, "--val-seen-paths", help="More paths per seen house, all val_seen (no more training data)."
     ),
+    mp3d_scale: int = typer.Option(
+        0,
+        "--mp3d-scale",
+        help="How many of the houses (the last ones) are Matterport-scale: 2-3 floors, 18-27 rooms, "
+        "0.6-1M triangles.",
+    ),
     as_json: bool = typer.Option(False, "--json"),
 ) -> None:
     """Write synthetic MP3D-format houses and R2R-CE (or RxR-CE) format episodes."""
@@ -295,7 +301,8 @@ def demo(
                 two_storey=two_storey,
                 unseen_scenes=unseen_scenes,
                 val_seen_paths=val_seen_paths,
-            )  # fmt: skip
+                mp3d_scale=mp3d_scale,
+            )
         ),
         as_json,
     )
@@ -457,12 +464,73 @@ def bench_sop(
 @bench_app.command("render")
 def bench_render(
     scenes: Path | None = typer.Option(None, "--scenes", help="Demo data root (default: generate one)."),
+    curve: bool = typer.Option(
+        False, "--curve", help="Instead: frames/s against triangle count, 2k to 2M (generated houses)."
+    ),
+    sizes: str | None = typer.Option(None, "--sizes", help="--curve points, e.g. 2k,20k,2M (default: all)."),
+    poses: int = typer.Option(40, "--poses", help="--curve: poses per house."),
+    no_habitat: bool = typer.Option(False, "--no-habitat", help="--curve: mesh backend only."),
     as_json: bool = typer.Option(False, "--json"),
 ) -> None:
-    """Mesh backend frames/s (224x224, 640x480, sparse) and sparse-vs-full fidelity."""
+    """Mesh backend frames/s (224x224, 640x480, sparse) and sparse-vs-full fidelity; with --curve, exact
+    frames/s against scene size, mesh vs habitat-sim."""
+    if curve:
+        from solnav.bench.scale import bench_render_curve
+
+        points = [s.strip() for s in sizes.split(",")] if sizes else None
+        _emit(_guard(lambda: bench_render_curve(points, poses, habitat=not no_habitat)), as_json)
+        return
     from solnav.bench.render import bench_render as fn
 
     _emit(_guard(lambda: fn(scenes)), as_json)
+
+
+@bench_app.command("train")
+def bench_train(
+    layouts: str = typer.Option("paper,compact", "--layouts", help="Prompt layouts: paper, compact."),
+    attention: str = typer.Option("sdpa,eager", "--attention", help="Attention implementations."),
+    checkpointing: str = typer.Option("off,on", "--checkpointing", help="Gradient checkpointing: off, on."),
+    batch: int = typer.Option(0, "--batch", help="Samples a step (0: 8 on a GPU, 1 on a CPU)."),
+    steps: int = typer.Option(0, "--steps", help="Timed steps (0: 10 on a GPU, 2 on a CPU)."),
+    warmup: int = typer.Option(1, "--warmup", help="Untimed steps first."),
+    device: str = typer.Option("auto", "--device", help="auto, cpu, cuda."),
+    dtype: str = typer.Option("auto", "--dtype", help="auto (bf16 on a GPU, fp32 on a CPU), bf16, fp32."),
+    layers: int = typer.Option(0, "--layers", help="Fewer layers than the real 28 (quick checks only)."),
+    max_memory_gib: float = typer.Option(0.0, "--max-memory-gib", help="Skip larger (0: 7 on a CPU)."),
+    steps_per_episode: float = typer.Option(56.0, "--steps-per-episode", help="R2R-CE samples an episode."),
+    mfu: float = typer.Option(0.35, "--mfu", help="CPU runs: assumed share of the GPU's peak."),
+    timeout: float = typer.Option(3600.0, "--timeout", help="Seconds one configuration may take."),
+    as_json: bool = typer.Option(False, "--json"),
+) -> None:
+    """Qwen3-Embedding-0.6B (random weights) LoRA training: samples/s, tokens/s, peak memory per layout,
+    attention and checkpointing; GPU-hours of the paper's 10 R2R-CE epochs."""
+    from solnav.bench.train import bench_train as fn
+
+    def go() -> Any:
+        marks = [s.strip() for s in checkpointing.split(",")]
+        bad = [m for m in marks if m not in ("on", "off")]
+        if bad:
+            raise PipelineError(f"--checkpointing: expected on, off, got {bad[0]!r}")
+        lays = tuple(s.strip() for s in layouts.split(","))
+        atts = tuple(s.strip() for s in attention.split(","))
+        for opt, got, ok in (("--layouts", lays, prompt_styles()), ("--attention", atts, ("sdpa", "eager"))):
+            for value in got:
+                _choice(opt, value, ok)
+        _choice("--dtype", dtype, ("auto", "bf16", "fp32"))
+        return fn(
+            lays, atts, tuple(m == "on" for m in marks), batch, steps, warmup, device, dtype, layers,
+            max_memory_gib, steps_per_episode, mfu, timeout,
+        )  # fmt: skip
+
+    _emit(_guard(go), as_json)
+
+
+@bench_app.command("surface")
+def bench_surface(as_json: bool = typer.Option(False, "--json")) -> None:
+    """The walkable surface of a three-floor 50 x 50 m house: build time and memory."""
+    from solnav.bench.scale import bench_surface as fn
+
+    _emit(_guard(fn), as_json)
 
 
 @bench_app.command("conformance")
