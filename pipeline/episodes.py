@@ -25,6 +25,7 @@ from solnav.pipeline.sim.replay import location_problem
 
 DatasetKind = Literal["r2r", "rxr"]
 Vec3 = tuple[float, float, float]
+Timed = tuple[str, float | None, float | None]
 
 SCENE_PREFIX = "data/scene_datasets/"
 """Some episode files give ``scene_id`` relative to the repository root; strip it (VLN-CE does too)."""
@@ -54,6 +55,8 @@ class Episode:
     gt_actions: tuple[int, ...] | None
     gt_locations: tuple[Vec3, ...] | None
     source: str
+    timed_instruction: tuple[Timed, ...] | None = None
+    """RxR's ``instruction.timed_instruction``: (word, start, end) per word, times in seconds or None."""
 
 
 @dataclass(frozen=True)
@@ -151,6 +154,29 @@ def _path(value: Any, name: str) -> tuple[Vec3, ...]:
     if not isinstance(value, list):
         raise _EpisodeProblem("bad_field", name, f"expected a list of [x, y, z], got {type(value).__name__}")
     return tuple(_vec3(p, f"{name}[{i}]") for i, p in enumerate(value))
+
+
+def _timed(value: Any) -> tuple[Timed, ...] | None:
+    """RxR's ``timed_instruction``: a list of ``{word, start_time, end_time}``. A time that is missing or
+    not a finite number (RxR has a few) is None; a malformed list or word is a bad field."""
+    if value is None:
+        return None
+    name = "instruction.timed_instruction"
+    if not isinstance(value, list):
+        raise _EpisodeProblem("bad_field", name, f"expected a list, got {type(value).__name__}")
+    out = []
+    for i, w in enumerate(value):
+        if not isinstance(w, dict) or not isinstance(w.get("word"), str):
+            raise _EpisodeProblem(
+                "bad_field", f"{name}[{i}]", f"expected {{word, start_time, end_time}}, got {w!r}"
+            )
+        times = []
+        for key in ("start_time", "end_time"):
+            t = w.get(key)
+            ok = isinstance(t, (int, float)) and not isinstance(t, bool) and math.isfinite(t)
+            times.append(float(t) if ok else None)
+        out.append((utf8(w["word"], f"{name}[{i}].word"), times[0], times[1]))
+    return tuple(out)
 
 
 def _require(rec: dict[str, Any], key: str) -> Any:
@@ -288,6 +314,7 @@ def _parse_episode(
     language = utf8(str(instr.get("language") or "en-US"), "instruction.language")
     iid = str(instr["instruction_id"]) if instr.get("instruction_id") is not None else eid
     utf8(iid, "instruction.instruction_id")
+    timed = _timed(instr.get("timed_instruction"))
     scene_path = scenes(utf8(scene_id, "scene_id"))
 
     actions = locations = None
@@ -316,6 +343,7 @@ def _parse_episode(
         gt_actions=actions,
         gt_locations=locations,
         source=source,
+        timed_instruction=timed,
     )
 
 

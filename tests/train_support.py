@@ -30,8 +30,9 @@ RULE = {"door": 3, "floor": 3, "wall": 1, "chair": 2, "table": 3}
 CYCLE = {1: 2, 2: 3, 3: 1}
 
 
-def tiny_bert(path: Path, seed: int = 0) -> Path:
-    """A randomly initialised 2-layer BERT with the packaged MiniLM tokenizer, saved to ``path``."""
+def tiny_bert(path: Path, seed: int = 0, **overrides: float) -> Path:
+    """A randomly initialised 2-layer BERT with the packaged MiniLM tokenizer, saved to ``path``
+    (``overrides``: other ``BertConfig`` values, e.g. no dropout)."""
     import torch
     from transformers import AutoTokenizer, BertConfig, BertModel
 
@@ -45,6 +46,7 @@ def tiny_bert(path: Path, seed: int = 0) -> Path:
         num_attention_heads=2,
         intermediate_size=64,
         max_position_embeddings=256,
+        **overrides,
     )
     torch.manual_seed(seed)
     BertModel(cfg).save_pretrained(str(path))

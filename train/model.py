@@ -313,11 +313,12 @@ def keep_layers(backbone: nn.Module, layers: int) -> nn.Module:
 
 
 def _policy_module(
-    source: str, pooling: str, head: str, head_hidden: int, head_dropout: float, layers: int, aux: int,
-    aux_weight: float, seed: int = 0,
+    backbone: nn.Module, pooling: str, head: str, head_hidden: int, head_dropout: float, layers: int,
+    aux: int, aux_weight: float, seed: int = 0,
 ) -> SolNavPolicy:  # fmt: skip
-    """The policy before LoRA; the heads are initialised from ``seed`` (after the backbone is loaded)."""
-    backbone = keep_layers(load_backbone(source), layers)
+    """The policy before LoRA on a loaded encoder (cut to ``layers``); the heads are initialised from
+    ``seed``."""
+    backbone = keep_layers(backbone, layers)
     hidden = int(backbone.config.hidden_size)
     torch.manual_seed(seed)
     heads = ChunkHeads(hidden, head, mlp_hidden=head_hidden, dropout=head_dropout)
@@ -327,8 +328,14 @@ def _policy_module(
     return SolNavPolicy(backbone, heads, pooling, aux_heads, aux_weight)
 
 
-def build_policy(
-    source: str,
+def build_policy(source: str, **kwargs: Any) -> Any:
+    """A trainable PEFT model: LoRA on the backbone's attention, heads trained in full and saved with it
+    (:func:`wrap_policy` on the encoder loaded from ``source``)."""
+    return wrap_policy(load_backbone(source), **kwargs)
+
+
+def wrap_policy(
+    backbone: nn.Module,
     *,
     pooling: str,
     head: str,
@@ -344,13 +351,12 @@ def build_policy(
     aux_steps: int = 0,
     aux_weight: float = 0.5,
 ) -> Any:
-    """A trainable PEFT model: LoRA on the backbone's attention, heads trained in full and saved with it.
-
-    The heads are initialised from ``seed`` so the same config builds the same starting point."""
+    """LoRA + heads on an encoder already built (``pipeline bench train`` builds it from a config). The
+    heads are initialised from ``seed`` so the same config builds the same starting point."""
     from peft import LoraConfig, get_peft_model
 
     policy = _policy_module(
-        source, pooling, head, head_hidden, head_dropout, encoder_layers, aux_steps, aux_weight, seed
+        backbone, pooling, head, head_hidden, head_dropout, encoder_layers, aux_steps, aux_weight, seed
     )
     config = LoraConfig(
         r=lora_r,
@@ -399,7 +405,9 @@ def load_policy(
     """Rebuild the base policy and load adapter + heads from a ``save_pretrained`` dir (inference mode)."""
     from peft import PeftModel
 
-    policy = _policy_module(source, pooling, head, head_hidden, 0.1, encoder_layers, aux_steps, 0.5)
+    policy = _policy_module(
+        load_backbone(source), pooling, head, head_hidden, 0.1, encoder_layers, aux_steps, 0.5
+    )
     from safetensors import SafetensorError
 
     weights = Path(adapter_dir) / "adapter_model.safetensors"

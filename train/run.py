@@ -19,7 +19,7 @@ import logging
 import os
 import time
 from collections.abc import Iterator, Sequence
-from contextlib import contextmanager, nullcontext
+from contextlib import ExitStack, contextmanager, nullcontext
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -200,15 +200,20 @@ class TrainConfig:
 
 
 def precision_flags(precision: str) -> dict[str, bool]:
-    """The ``bf16`` / ``fp16`` flags of TrainingArguments for ``train.precision``."""
+    """The ``bf16`` / ``fp16`` (and, for bf16 on a CPU, ``use_cpu``) flags of TrainingArguments for
+    ``train.precision``. bf16 runs on a CPU where torch computes in it (autocast); fp16 needs a GPU."""
     import torch
+    from transformers.utils import is_torch_bf16_available_on_device
 
     cuda = torch.cuda.is_available()
     if precision == "auto":
         precision = ("bf16" if torch.cuda.is_bf16_supported() else "fp16") if cuda else "fp32"
-    if precision in ("bf16", "fp16") and not cuda:
-        raise PipelineError(f"train.precision: {precision!r} needs a GPU; none is visible (use 'fp32')")
-    return {"bf16": precision == "bf16", "fp16": precision == "fp16"}
+    if precision == "fp16" and not cuda:
+        raise PipelineError("train.precision: 'fp16' needs a GPU; none is visible (use 'bf16' or 'fp32')")
+    if precision == "bf16" and not cuda and not is_torch_bf16_available_on_device("cpu"):
+        raise PipelineError("train.precision: 'bf16': no GPU is visible and torch has no bf16 on this CPU")
+    cpu_bf16 = {"use_cpu": True} if precision == "bf16" and not cuda else {}  # transformers asks for it
+    return {"bf16": precision == "bf16", "fp16": precision == "fp16", **cpu_bf16}
 
 
 def training_arguments(**kwargs: Any) -> Any:
@@ -404,7 +409,8 @@ def _prepare(cfg: TrainConfig, console: Any) -> _Prepared:
 
     source = resolve_model_source(cfg.model)
     tokenizer = load_tokenizer(source, cfg.pooling)
-    cache = Path(cfg.out) / ".cache"
+    # only rank 0 writes the out dir: other ranks of a multi-process run use datasets' own cache
+    cache = Path(cfg.out) / ".cache" if os.environ.get("RANK", "0") == "0" else None
     corpora = open_corpora(cfg.data)
     splits = [cfg.train_split, *cfg.eval_splits]
     train_ds = load_samples(corpora, cfg.train_split, cache)
@@ -517,7 +523,7 @@ def _selection(
     return train_ds, selection_ds, record
 
 
-def _arguments(cfg: TrainConfig, train_samples: int, progress: bool) -> Any:
+def _arguments(cfg: TrainConfig, train_samples: int, progress: bool, precision: dict[str, bool]) -> Any:
     """TrainingArguments: evaluate and checkpoint every ``eval_steps``, keep the best by step-0 accuracy."""
     import torch
 
@@ -553,7 +559,7 @@ def _arguments(cfg: TrainConfig, train_samples: int, progress: bool) -> Any:
         remove_unused_columns=False,
         report_to="none",
         disable_tqdm=not progress,
-        **precision_flags(cfg.precision),
+        **precision,
     )
 
 
@@ -648,13 +654,14 @@ def run(
     cfg: TrainConfig, *, progress: bool = True, callbacks: list[Any] | None = None, wait: bool = False
 ) -> dict[str, Any]:
     """Train, select the best checkpoint, save it, score it; returns the summary (also in metrics.json).
-    The out dir is locked for the run (the main process of a multi-GPU run holds the lock)."""
+    The out dir is locked for the run: in a multi-process run (``accelerate launch``, ``torchrun``) rank 0
+    holds the lock and every rank stops with its refusal; rank 0 releases it after every rank is done."""
     chash = config_hash(cfg)
     main = os.environ.get("RANK", "0") == "0"
     if main:
         check_out_dir(Path(cfg.out), "train", claim=CONFIG_FILE)
     _preflight(cfg)
-    with out_dir_lock(Path(cfg.out), wait=wait) if main else nullcontext():
+    with _locked(Path(cfg.out), wait, main):
         done = _finished(cfg, chash)
         if done is not None:
             return done
@@ -669,15 +676,45 @@ def run(
             return summary
 
 
+@contextmanager
+def _locked(out: Path, wait: bool, main: bool) -> Iterator[None]:
+    """The out-dir lock, held by rank 0. In a multi-process run every rank waits for rank 0's outcome:
+    refused, every rank raises the same error (rather than waiting in a collective for a rank 0 that is
+    gone); granted, rank 0 keeps it until every rank has finished."""
+    if int(os.environ.get("WORLD_SIZE", "1")) < 2:
+        with out_dir_lock(out, wait=wait):
+            yield
+        return
+    import torch.distributed as dist
+    from accelerate import PartialState
+
+    PartialState()  # the process group Trainer uses (gloo on CPUs, nccl on GPUs)
+    with ExitStack() as stack:
+        refusal = [None]
+        if main:
+            try:
+                stack.enter_context(out_dir_lock(out, wait=wait))
+            except PipelineError as exc:
+                refusal = [str(exc)]
+        dist.broadcast_object_list(refusal, src=0)
+        if refusal[0] is not None:
+            raise PipelineError(refusal[0])
+        try:
+            yield
+        finally:
+            dist.barrier()
+
+
 def _train(cfg: TrainConfig, chash: str, progress: bool, callbacks: list[Any]) -> dict[str, Any]:
     from transformers.trainer_utils import get_last_checkpoint
 
     console = _console(progress)
     out = Path(cfg.out)
+    precision = precision_flags(cfg.precision)  # refused before any work, not after the token statistics
     prep = _prepare(cfg, console)
     for warning in prep.selection["warnings"]:
         logging.getLogger(f"{LOGGER}.train").warning("%s", warning)
-    args = _arguments(cfg, len(prep.train_set), progress)
+    args = _arguments(cfg, len(prep.train_set), progress, precision)
     spec = checkpoint_spec(prep.corpora, prep.prompt, prep.noise)
     resolved = public(_resolved(cfg, chash, prep, spec), out)  # published: no absolute path
     if args.should_save:  # the main process of a multi-GPU run; the claim before Trainer's first file
