@@ -14,26 +14,32 @@ Augment, train, eval's offline scoring, inspect and predict all read through :cl
 Join keys: a sample's *current* frame is ``frames`` row ``(frames_key, step)``; the frames its prompt
 shows are ``(frames_key, frame_steps[i])``. Joining on ``frames_key`` alone fans out to every step of the
 trajectory.
+
+It is also the one write side: the layout names (:data:`MANIFEST`, :data:`CARD`, :data:`SAMPLES`,
+:data:`FRAMES`, :func:`shard_path`) and :class:`CorpusWriter`, which every stage that writes a corpus
+(convert, augment) uses for a unit's shards, their abort and their completion record, and
+:func:`manifest_core` / :func:`publish` for the manifest every corpus starts with and the order its last
+files appear in (the card, then the manifest: a manifest on disk means the corpus is whole).
 """
 
 from __future__ import annotations
 
+import os
 import re
-from collections import OrderedDict
-from collections.abc import Iterator, Sequence
-from dataclasses import dataclass
+import shutil
+from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
+from types import TracebackType
 from typing import Any
 
-import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
 
 from solnav.pipeline.config import from_dict
 from solnav.pipeline.errors import PipelineError, naming
-from solnav.pipeline.jsonio import loads
+from solnav.pipeline.framestore import FrameStore, frame_resolutions
+from solnav.pipeline.jsonio import loads, read_json
 from solnav.pipeline.obs.actions import CHUNK_SIZE, NUM_ACTIONS
-from solnav.pipeline.obs.grids import Frame, Grid
 from solnav.pipeline.obs.noise import NoiseConfig, apply_noise
 from solnav.pipeline.obs.prompt import (
     PromptConfig,
@@ -49,15 +55,42 @@ from solnav.pipeline.obs.prompt import (
 )
 from solnav.pipeline.shards import (
     SAMPLES_SCHEMA,
-    frames_schema,
-    load_manifest_json,
+    SCHEMA_VERSION,
+    ShardInfo,
+    ShardWriter,
+    WriterOptions,
     num_rows,
     open_shard,
     read_table,
+    sha256_file,
     shard_files,
+    shard_name,
     validate_schema,
+    write_json_atomic,
+    write_text_atomic,
 )
 from solnav.pipeline.spec import ObservationSpec, spec_of_manifest
+from solnav.pipeline.stage import BatchStage, has_records, load_valid_record, package_version, write_record
+
+__all__ = [
+    "CARD",
+    "FRAMES",
+    "MANIFEST",
+    "SAMPLES",
+    "Corpus",
+    "CorpusStage",
+    "CorpusWriter",
+    "FrameStore",
+    "frame_resolutions",
+]
+
+MANIFEST = "manifest.json"
+"""Written last by every stage that writes a corpus: its presence means the corpus is whole."""
+CARD = "README.md"
+"""The dataset card (Hub metadata + how the corpus was made), written just before the manifest."""
+SAMPLES = "samples"
+FRAMES = "frames"
+"""The two shard folders: one row per (instruction, step); one row per rendered step."""
 
 NO_NOISE = "{}"
 SHARD_NAME = re.compile(r"^(?P<split>.+)-(?P<index>\d{5})-of-(?P<count>\d{5})\.parquet$")
@@ -69,11 +102,6 @@ def shard_split(path: Path) -> str:
     if m is None:
         raise PipelineError(f"{path}: shard name must be '{{split}}-NNNNN-of-NNNNN.parquet'")
     return m["split"]
-
-
-def frame_resolutions(schema: pa.Schema) -> list[int]:
-    """The grid resolutions a frames shard holds (its ``depth_{n}`` columns)."""
-    return sorted(int(c.split("_")[1]) for c in schema.names if re.fullmatch(r"depth_\d+", c))
 
 
 def row_noise(row: dict[str, Any], where: str) -> tuple[NoiseConfig, int] | None:
@@ -106,145 +134,6 @@ def check_labels(path: Path) -> None:
         raise PipelineError(f"{path}: field 'actions': action id outside 0..{NUM_ACTIONS - 1}")
 
 
-@dataclass
-class _Shard:
-    """One decoded frames shard: row index by (frames_key, step), grids as arrays, labels as codes."""
-
-    index: dict[tuple[str, int], int]
-    depth: dict[int, np.ndarray]
-    codes: dict[tuple[str, int], np.ndarray]
-    action: np.ndarray
-
-
-class FrameStore:
-    """Frames by ``(frames_key, step)`` over some frames shards, decoded a shard at a time.
-
-    An index ``frames_key -> shard`` (one column per shard) is read up front, so samples whose trajectories
-    live in another tool's differently cut frames shards are still found. Decoded shards keep labels as
-    integer codes into one vocabulary; ``max_shards`` bounds how many stay decoded (0: all, what training
-    wants; augment keeps two)."""
-
-    def __init__(self, files: Sequence[Path], resolutions: Sequence[int], max_shards: int = 0) -> None:
-        self.files = list(files)
-        self.resolutions = sorted(set(resolutions))
-        self.max_shards = max_shards
-        self.key_file: dict[str, int] = {}
-        for i, f in enumerate(self.files):
-            pf = open_shard(f)
-            have = frame_resolutions(pf.schema_arrow)
-            missing = [n for n in self.resolutions if n not in have]
-            if missing:
-                n = missing[0]
-                raise PipelineError(
-                    f"{f}: the requested prompt needs {n}x{n} grids (columns depth_{n}, semantic_{n}, "
-                    f"color_{n}); these frames have resolutions {have}"
-                )
-            validate_schema(pf.schema_arrow, frames_schema(self.resolutions), f)
-            keys = read_table(f, columns=["frames_key"]).column("frames_key").unique().to_pylist()
-            for k in keys:
-                self.key_file.setdefault(k, i)
-        self._lookup: dict[str, int] = {}
-        self._vocab = np.asarray([], dtype=object)
-        self._shards: OrderedDict[int, _Shard] = OrderedDict()
-
-    def _shard(self, key: str) -> tuple[_Shard, int]:
-        i = self.key_file.get(key)
-        if i is None:
-            raise PipelineError(f"frames: frames_key {key!r} is in no frames shard")
-        if i not in self._shards:
-            self._shards[i] = self._decode(self.files[i])
-            while self.max_shards and len(self._shards) > self.max_shards:
-                self._shards.popitem(last=False)
-        self._shards.move_to_end(i)
-        return self._shards[i], i
-
-    def _decode(self, path: Path) -> _Shard:
-        cols = ["frames_key", "step", "action"] + [
-            f"{k}_{n}" for n in self.resolutions for k in ("depth", "semantic", "color")
-        ]
-        pf = open_shard(path)
-        index: dict[tuple[str, int], int] = {}
-        depth: dict[int, list[np.ndarray]] = {n: [] for n in self.resolutions}
-        codes: dict[tuple[str, int], list[np.ndarray]] = {}
-        taken: list[np.ndarray] = []
-        rows = 0
-        # Row group by row group: pyarrow cannot read a whole multi-group file whose grids are stored as
-        # list<dictionary<string>> (another writer's choice) into one table.
-        for g in range(pf.metadata.num_row_groups):
-            with naming(path, "read"):
-                table = pf.read_row_group(g, columns=cols)
-            for r, (k, s) in enumerate(
-                zip(table.column("frames_key").to_pylist(), table.column("step").to_pylist(), strict=True)
-            ):
-                index[(k, int(s))] = rows + r
-            taken.append(table.column("action").to_numpy(zero_copy_only=False).astype(np.int64))
-            for n in self.resolutions:
-                depth[n].append(self._depth(table, n, path))
-                for kind in ("semantic", "color"):
-                    codes.setdefault((kind, n), []).append(self._codes(table, kind, n, path))
-            rows += table.num_rows
-        return _Shard(
-            index,
-            {n: np.concatenate(v) if v else np.zeros((0, n, n), np.float32) for n, v in depth.items()},
-            {k: np.concatenate(v) for k, v in codes.items()},
-            np.concatenate(taken) if taken else np.zeros(0, np.int64),
-        )
-
-    @staticmethod
-    def _depth(table: pa.Table, n: int, path: Path) -> np.ndarray:
-        d = pc.list_flatten(table.column(f"depth_{n}")).to_numpy(zero_copy_only=False)
-        if d.size != table.num_rows * n * n:
-            raise PipelineError(f"{path}: column 'depth_{n}': expected {n * n} values per frame")
-        return d.astype(np.float32).reshape(-1, n, n)
-
-    def _codes(self, table: pa.Table, kind: str, n: int, path: Path) -> np.ndarray:
-        flat = pc.list_flatten(table.column(f"{kind}_{n}")).combine_chunks()
-        if pa.types.is_dictionary(flat.type):
-            flat = flat.cast(pa.string())
-        if flat.null_count:
-            raise PipelineError(f"{path}: column '{kind}_{n}': null label")
-        enc = pc.dictionary_encode(flat)
-        local = [self._code(v) for v in enc.dictionary.to_pylist()]
-        idx = np.asarray(local, dtype=np.int32)[enc.indices.to_numpy(zero_copy_only=False)]
-        if idx.size != table.num_rows * n * n:
-            raise PipelineError(f"{path}: column '{kind}_{n}': expected {n * n} values per frame")
-        return idx.reshape(-1, n, n)
-
-    def _code(self, label: str) -> int:
-        code = self._lookup.get(label)
-        if code is None:
-            code = self._lookup[label] = len(self._lookup)
-            self._vocab = np.asarray(list(self._lookup), dtype=object)
-        return code
-
-    def _row(self, key: str, step: int) -> tuple[_Shard, int]:
-        shard, i = self._shard(key)
-        try:
-            return shard, shard.index[(key, int(step))]
-        except KeyError:
-            raise PipelineError(f"{self.files[i]}: no frame for frames_key {key!r} step {step}") from None
-
-    def frame(self, key: str, step: int) -> Frame:
-        """The grids of one frame, as the prompt renderer takes them."""
-        shard, row = self._row(key, step)
-        return {
-            n: Grid(
-                shard.depth[n][row],
-                self._vocab[shard.codes[("semantic", n)][row]],
-                self._vocab[shard.codes[("color", n)][row]],
-            )
-            for n in self.resolutions
-        }
-
-    def actions(self, key: str, steps: Sequence[int]) -> list[int]:
-        """The SOL-Nav actions taken at ``steps`` of trajectory ``key``."""
-        out = []
-        for s in steps:
-            shard, row = self._row(key, s)
-            out.append(int(shard.action[row]))
-        return out
-
-
 class Corpus:
     """A corpus directory: ``samples/`` (+ ``frames/``) shards, ``manifest.json`` and its spec."""
 
@@ -266,8 +155,8 @@ class Corpus:
         for f in files:
             shard_split(f)
             validate_schema(open_shard(f).schema_arrow, SAMPLES_SCHEMA, f)
-        manifest = load_manifest_json(root) if (root / "manifest.json").is_file() else None
-        return cls(root, manifest, spec_of_manifest(manifest, str(root / "manifest.json")))
+        manifest = load_manifest_json(root) if (root / MANIFEST).is_file() else None
+        return cls(root, manifest, spec_of_manifest(manifest, str(root / MANIFEST)))
 
     # --- metadata ---
 
@@ -288,7 +177,7 @@ class Corpus:
             return self.spec.prompt
         doc = ((self.manifest or {}).get("config") or {}).get("prompt")
         if isinstance(doc, dict):
-            return prompt_config_from_dict(doc, f"{self.root / 'manifest.json'}: config.prompt")
+            return prompt_config_from_dict(doc, f"{self.root / MANIFEST}: config.prompt")
         return None
 
     def sample_files(self, split: str) -> list[Path]:
@@ -340,6 +229,26 @@ class Corpus:
 
     # --- frames and prompts ---
 
+    def find_sample(self, sample_id: str) -> dict[str, Any] | None:
+        """One sample row by id (``train/12/0``), or None."""
+        for split in self.splits:
+            if not sample_id.startswith(f"{split}/"):
+                continue
+            for f in self.sample_files(split):
+                t = read_table(f, filters=[("sample_id", "==", sample_id)])
+                if t.num_rows:
+                    return t.to_pylist()[0]
+        return None
+
+    def frame_row(self, split: str, key: str, step: int, columns: Sequence[str]) -> dict[str, Any] | None:
+        """Columns of the frames row ``(key, step)`` (its pose, its action), or None."""
+        filters = [("frames_key", "==", key), ("step", "==", int(step))]
+        for f in self.frame_files(split):
+            t = read_table(f, columns=list(columns), filters=filters)
+            if t.num_rows:
+                return t.to_pylist()[0]
+        return None
+
     def frames(
         self, resolutions: Sequence[int], splits: Sequence[str] | None = None, max_shards: int = 0
     ) -> FrameStore:
@@ -358,6 +267,26 @@ class Corpus:
     def stored_matches(self, cfg: PromptConfig) -> bool:
         """Whether the stored prompts are what ``cfg`` renders (the corpus records exactly this config)."""
         return self.prompt_config == cfg
+
+    def needs_frames(
+        self, cfg: PromptConfig, splits: Sequence[str] = (), rows: Sequence[dict[str, Any]] | None = None
+    ) -> bool:
+        """The one rule for whether texts for ``cfg`` must be rendered from frames: the stored prompts
+        follow another config, or some samples (of ``rows``, else of ``splits``) were stored without a
+        prompt (``--no-prompt``)."""
+        if not self.stored_matches(cfg):
+            return True
+        if rows is not None:
+            return any(r.get("prompt") is None for r in rows)
+        return any(_null_prompts(f) for s in splits for f in self.sample_files(s) if num_rows(f))
+
+    def prompt_frames(
+        self, cfg: PromptConfig, splits: Sequence[str], rows: Sequence[dict[str, Any]] | None = None
+    ) -> FrameStore | None:
+        """The frames :meth:`prompt` renders from, when :meth:`needs_frames` says they are needed."""
+        if not self.needs_frames(cfg, splits, rows):
+            return None
+        return self.frames(sorted(cfg.resolutions()), [s for s in splits if self.frame_files(s)])
 
     def prompt(
         self, row: dict[str, Any], cfg: PromptConfig, store: FrameStore | None = None, *, render: bool = False
@@ -412,8 +341,155 @@ class Corpus:
         return prompt_template(list(inputs.frames), cfg, inputs.actions)
 
 
+def _null_prompts(path: Path) -> int:
+    return read_table(path, columns=["prompt"]).column("prompt").null_count
+
+
 def _split_of(row: dict[str, Any]) -> str:
     split = row.get("split")
     if split:
         return str(split)
     return str(row["frames_key"]).split("/", 1)[0]
+
+
+# --- the write side ----------------------------------------------------------------------------------
+
+
+def shard_path(kind: str, split: str, index: int, count: int) -> str:
+    """A shard's path inside a corpus: ``samples/train-00000-of-00002.parquet``."""
+    return f"{kind}/{shard_name(split, index, count)}"
+
+
+def write_manifest(out_dir: Path, manifest: dict[str, Any]) -> Path:
+    p = Path(out_dir) / MANIFEST
+    write_json_atomic(p, {"schema_version": SCHEMA_VERSION, **manifest})
+    return p
+
+
+def load_manifest_json(out_dir: Path) -> dict[str, Any]:
+    p = Path(out_dir) / MANIFEST
+    if not p.is_file():
+        raise PipelineError(f"{out_dir}: no {MANIFEST} (not a finished pipeline output)")
+    doc = read_json(p)
+    if not isinstance(doc, dict):
+        raise PipelineError(f"{p}: expected a JSON object")
+    return doc
+
+
+class CorpusWriter:
+    """One unit's shards of a corpus, published together.
+
+    ``open`` starts a shard (written under a temporary name); any exception inside the ``with`` block
+    aborts every open shard, so a failed unit leaves nothing under a final name. ``close`` publishes them in
+    the order they were opened and ``record`` then writes the unit's completion record: files first,
+    record last, so a record that validates proves the unit."""
+
+    def __init__(self, out: Path, unit_id: str, job_hash: str, options: WriterOptions) -> None:
+        self.out, self.unit_id, self.job_hash, self.options = Path(out), unit_id, job_hash, options
+        self._writers: list[ShardWriter] = []
+        self._infos: list[ShardInfo] = []
+
+    def __enter__(self) -> CorpusWriter:
+        return self
+
+    def __exit__(
+        self, kind: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
+    ) -> None:
+        if kind is not None:
+            for w in self._writers:
+                w.abort()
+
+    def open(self, rel: str, schema: pa.Schema) -> ShardWriter:
+        writer = ShardWriter(self.out, rel, schema, self.options)
+        self._writers.append(writer)
+        return writer
+
+    def link(self, rel: str, source: Path) -> ShardInfo:
+        """Pass a shard through unchanged: a hard link where the filesystem allows, else a copy; atomic."""
+        dest = self.out / rel
+        dest.parent.mkdir(parents=True, exist_ok=True)
+        tmp = dest.with_name(f".{dest.name}.tmp-{os.getpid()}")
+        tmp.unlink(missing_ok=True)
+        try:
+            os.link(source, tmp)
+        except OSError:
+            shutil.copyfile(source, tmp)
+        os.replace(tmp, dest)
+        meta = open_shard(dest).metadata
+        info = ShardInfo(rel, meta.num_rows, dest.stat().st_size, sha256_file(dest), meta.num_row_groups)
+        self._infos.append(info)
+        return info
+
+    def close(self) -> list[ShardInfo]:
+        """Publish every opened shard (in order); returns what the record will list."""
+        self._infos += [w.close() for w in self._writers]
+        self._writers = []
+        return self._infos
+
+    def record(self, extra: dict[str, Any]) -> None:
+        write_record(self.out, self.unit_id, self.job_hash, self._infos, extra)
+
+
+def unit_records(out: Path, unit_ids: Sequence[str], job_hash: str, stage: str) -> list[dict[str, Any]]:
+    """The completion records of a finished run's units (every one must be there: the skeleton only
+    finishes a run whose units are all done)."""
+    records = []
+    for uid in unit_ids:
+        rec = load_valid_record(out, uid, job_hash, verify_hash=False)
+        if rec is None:
+            raise PipelineError(f"{out}: shard {uid} has no valid completion record after {stage}")
+        records.append(rec)
+    return records
+
+
+SHARD_KEYS = ("path", "rows", "bytes", "sha256", "row_groups")
+"""What a manifest lists of every shard (what ``pipeline push`` and a reader verify)."""
+
+
+def manifest_core(
+    stage: BatchStage, records: Sequence[dict[str, Any]], spec: ObservationSpec | None
+) -> dict[str, Any]:
+    """The part of every corpus manifest that is the same for every stage: who wrote it, from what
+    config and inputs, the spec, and its shards (from the units' records)."""
+    shards = [{k: f[k] for k in SHARD_KEYS} for rec in records for f in rec["files"]]
+    return {
+        "stage": stage.name,
+        "package_version": package_version(),
+        "config": stage.stored,
+        "config_hash": stage.job_hash,
+        **({} if spec is None else {"observation_spec": spec.to_dict()}),
+        "inputs_sha256": stage.inputs_hash or "",
+        "inputs": stage.input_entries,
+        "shards": shards,
+    }
+
+
+def publish(out: Path, manifest: dict[str, Any], card: Callable[[dict[str, Any]], str]) -> dict[str, Any]:
+    """Write the card, then the manifest (a manifest on disk means the whole corpus is done; a run killed
+    in between leaves no manifest, and its rerun writes both). Returns the manifest as published."""
+    manifest = {"schema_version": SCHEMA_VERSION, **manifest}
+    write_text_atomic(Path(out) / CARD, card(manifest))
+    write_manifest(out, manifest)
+    return manifest
+
+
+class CorpusStage(BatchStage):
+    """A batch stage whose output is a corpus (convert, augment): its results are the manifest or any
+    record, and a manifest bound to this job and these inputs is a finished output."""
+
+    input_entries: list[dict[str, Any]]
+    """The inputs as the manifest lists them (portable path, kind, bytes, sha256)."""
+
+    def has_results(self) -> bool:
+        return has_records(self.out, (MANIFEST,))
+
+    def finished_manifest(self) -> dict[str, Any] | None:
+        """The manifest of a finished output of this job, else None (work the rest)."""
+        if not (self.out / MANIFEST).is_file():
+            return None
+        manifest = load_manifest_json(self.out)
+        if manifest.get("config_hash") != self.job_hash:
+            return None
+        if self.inputs_hash is not None and manifest.get("inputs_sha256") != self.inputs_hash:
+            return None
+        return manifest

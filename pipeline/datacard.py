@@ -11,12 +11,6 @@ import pyarrow as pa
 
 from solnav.pipeline.shards import MP3D_TERMS, read_table, shard_files
 
-SOURCES = {
-    "r2r": ("R2R-CE (VLN-CE)", "https://github.com/jacobkrantz/VLN-CE"),
-    "rxr": ("RxR-CE (VLN-CE)", "https://github.com/jacobkrantz/VLN-CE"),
-    "lerobot": ("LeRobot-format recorded trajectories", "https://github.com/huggingface/lerobot"),
-}
-
 COLUMN_NOTES = {
     "frames_key": "trajectory id; with `step` the key of a frame",
     "step": "step index in the trajectory (0-based)",
@@ -37,8 +31,8 @@ def languages(out: Path) -> list[str]:
     return found or ["en"]
 
 
-def sources_section(dataset: str) -> str:
-    name, link = SOURCES.get(dataset, (dataset, ""))
+def sources_section(name: str, link: str = "") -> str:
+    """Where the episodes came from (an input format's ``citation``) and the terms that apply."""
     where = f" ({link})" if link else ""
     return f"""## Sources and their terms
 

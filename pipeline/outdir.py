@@ -6,7 +6,7 @@ have its files replaced. A directory is ours when it is missing or empty, when i
 claim file written by this project (``config.json`` with ``stage`` and ``config_hash``; train:
 ``train_config.json``), or when it holds only what a run writes before its claim (the lock, the logs,
 temporaries). Anything else is refused, naming what is there; whether the claim is for this config is
-:func:`solnav.pipeline.shards.claim_out_dir`'s question, asked later under the lock.
+:func:`solnav.pipeline.stage.claim_out_dir`'s question, asked later under the lock.
 """
 
 from __future__ import annotations

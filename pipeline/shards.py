@@ -1,10 +1,11 @@
-"""Parquet shards that survive crashes, their completion records, manifest.json and the dataset card.
+"""Parquet shards that survive crashes, atomic JSON and text files, and the dataset card.
 
 Every file under a final name is complete: shards and JSON are written to a temporary name in the same
 directory, flushed, fsynced and renamed (``os.replace`` is atomic on POSIX). A shard's completion record is
-written after its files, so a record that validates (sizes and sha256 match) proves the shard is done.
+written after its files (:mod:`solnav.pipeline.stage`), so a record that validates (sizes and sha256 match)
+proves the shard is done.
 Writer options are fixed and no timestamp goes into any file, so the same rows give byte-identical files.
-Convert writes through this module; augment and eval reuse it.
+The corpus format (layout names, the writer every corpus stage uses) is :mod:`solnav.pipeline.corpus`.
 """
 
 from __future__ import annotations
@@ -13,8 +14,8 @@ import contextlib
 import hashlib
 import json
 import os
-from collections.abc import Iterable, Mapping, Sequence
-from dataclasses import asdict, dataclass
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -22,13 +23,9 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from solnav.pipeline.errors import PipelineError, naming
-from solnav.pipeline.jsonio import read_json
 
 SCHEMA_VERSION = 1
-STATE_DIR = "_state"
 TMP_MARK = ".tmp-"
-INPUTS_FILE = "inputs.json"
-"""Under ``_state/``: the local ``{absolute path: sha256}`` of the inputs (never published)."""
 
 _DICT = {b"solnav.encoding": b"dictionary"}
 """Field metadata marking a column for Parquet dictionary encoding. The grid name columns are plain
@@ -357,173 +354,7 @@ def shard_files(out_dir: Path, kind: str, split: str | None = None) -> list[Path
     return sorted(p for p in (Path(out_dir) / kind).glob(pattern) if not p.name.startswith("."))
 
 
-# --- completion records ---------------------------------------------------------------------------
-
-
-def record_path(out_dir: Path, shard_id: str) -> Path:
-    return Path(out_dir) / STATE_DIR / f"{shard_id}.json"
-
-
-def write_record(
-    out_dir: Path, shard_id: str, config_hash: str, files: Sequence[ShardInfo], extra: dict
-) -> None:
-    """Mark a shard complete (after its files are in place)."""
-    rec = {"shard": shard_id, "config_hash": config_hash, "files": [asdict(f) for f in files], **extra}
-    write_json_atomic(record_path(out_dir, shard_id), rec)
-
-
-def load_valid_record(
-    out_dir: Path, shard_id: str, config_hash: str, *, verify_hash: bool = True
-) -> dict | None:
-    """The shard's completion record if it exists and its files match it (size, sha256), else None."""
-    p = record_path(out_dir, shard_id)
-    if not p.is_file():
-        return None
-    try:
-        rec = read_json(p)
-    except (OSError, PipelineError):  # a damaged record is no record: the shard is redone
-        return None
-    if not isinstance(rec, dict) or rec.get("config_hash") != config_hash:
-        return None
-    files = rec.get("files", [])
-    if not isinstance(files, list) or not all(isinstance(f, dict) for f in files):
-        return None
-    for f in files:
-        fp = Path(out_dir) / str(f.get("path"))
-        if not fp.is_file() or fp.stat().st_size != f.get("bytes"):
-            return None
-        if verify_hash and sha256_file(fp) != f.get("sha256"):
-            return None
-    return rec
-
-
-def remove_temporaries(out_dir: Path) -> int:
-    """Delete temporary files a killed run left behind; returns how many."""
-    n = 0
-    for p in Path(out_dir).rglob(f".*{TMP_MARK}*"):
-        if p.is_file():
-            p.unlink(missing_ok=True)
-            n += 1
-    return n
-
-
-def claim_out_dir(
-    out_dir: Path,
-    stage: str,
-    config: dict[str, Any],
-    config_hash: str,
-    inputs_hash: str | None = None,
-    inputs: dict[str, str] | None = None,
-    roots: Mapping[str, Path] | None = None,
-    *,
-    results: bool = True,
-) -> bool:
-    """Bind ``out_dir`` to one config and the content of its input files: store them on first use,
-    refuse others later (naming the first input file that changed, when ``inputs`` fingerprints are
-    given). Returns True if the directory was already bound to this config and these inputs (a rerun).
-    ``results``: whether the directory holds results of its claim (completion records, a manifest); a
-    claim without any (a run that stopped before its first unit was done) is replaced, not refused, so a
-    setting or an input file fixed after such a stop runs: nothing of the old claim can mix in.
-
-    ``config.json`` is published, so its config and input names are portable (:mod:`solnav.pipeline.portable`,
-    ``roots`` name the input roots); the ``{absolute path: sha256}`` map the refusal names a file from is
-    kept in ``_state/inputs.json``."""
-    from solnav.pipeline.outdir import read_claim
-    from solnav.pipeline.portable import public
-
-    out_dir = Path(out_dir)
-    p = out_dir / "config.json"
-    if p.is_file():
-        problem = _claim_problem(out_dir, read_claim(p), stage, config_hash, inputs_hash, inputs)
-        if problem is None:
-            return True
-        if results:
-            raise PipelineError(problem)
-    doc = {"stage": stage, "config_hash": config_hash, "inputs_sha256": inputs_hash}
-    doc["config"] = public(config, out_dir, roots)
-    if inputs is not None:
-        write_json_atomic(out_dir / STATE_DIR / INPUTS_FILE, inputs)
-        doc["inputs"] = public(inputs, out_dir, roots)
-    write_json_atomic(p, doc)
-    return False
-
-
-def _claim_problem(
-    out_dir: Path,
-    prev: dict[str, Any],
-    stage: str,
-    config_hash: str,
-    inputs_hash: str | None,
-    inputs: dict[str, str] | None,
-) -> str | None:
-    """Why the claim ``prev`` is not this run's (another stage or config, other input files), or None."""
-    from solnav.pipeline.hashing import first_change
-
-    if prev["config_hash"] != config_hash or prev["stage"] != stage:
-        return (
-            f"{out_dir}: holds a {prev['stage']} run with config hash {prev['config_hash']}, "
-            f"this config hashes to {config_hash}; use another out dir or remove it (outputs never mix)"
-        )
-    if prev.get("inputs_sha256") == inputs_hash:
-        return None
-    before = _local_inputs(out_dir, prev)
-    what = (
-        first_change(before, inputs)
-        if before is not None and inputs is not None
-        else f"inputs sha256 {prev.get('inputs_sha256')}, now {inputs_hash}"
-    )
-    return (
-        f"{out_dir}: was written from other input files ({what}); use another out dir or remove it "
-        "(it is never reported up to date for changed inputs)"
-    )
-
-
-def has_records(out_dir: Path) -> bool:
-    """Whether ``out_dir`` holds a ``manifest.json`` or any completion record, whatever config they were
-    written for (an unreadable file under ``_state/`` counts: never assume it away)."""
-    out_dir = Path(out_dir)
-    if (out_dir / "manifest.json").is_file():
-        return True
-    for path in (out_dir / STATE_DIR).rglob("*.json"):
-        if path == out_dir / STATE_DIR / INPUTS_FILE:
-            continue
-        try:
-            doc = read_json(path)
-        except (OSError, PipelineError):
-            return True
-        if isinstance(doc, dict) and "shard" in doc:
-            return True
-    return False
-
-
-def _local_inputs(out_dir: Path, prev: dict[str, Any]) -> dict[str, str] | None:
-    """The ``{absolute path: sha256}`` map an output was written from (``_state/inputs.json``; outputs
-    written before it existed keep it in ``config.json``)."""
-    local = out_dir / STATE_DIR / INPUTS_FILE
-    try:
-        doc = read_json(local) if local.is_file() else prev.get("inputs")
-    except (OSError, PipelineError):
-        doc = prev.get("inputs")
-    return doc if isinstance(doc, dict) else None
-
-
-# --- manifest + dataset card -----------------------------------------------------------------------
-
-
-def write_manifest(out_dir: Path, manifest: dict[str, Any]) -> Path:
-    p = Path(out_dir) / "manifest.json"
-    write_json_atomic(p, {"schema_version": SCHEMA_VERSION, **manifest})
-    return p
-
-
-def load_manifest_json(out_dir: Path) -> dict[str, Any]:
-    p = Path(out_dir) / "manifest.json"
-    if not p.is_file():
-        raise PipelineError(f"{out_dir}: no manifest.json (not a finished pipeline output)")
-    doc = read_json(p)
-    if not isinstance(doc, dict):
-        raise PipelineError(f"{p}: expected a JSON object")
-    return doc
+# --- dataset card --------------------------------------------------------------------------------
 
 
 MP3D_TERMS = "https://kaldir.vc.in.tum.de/matterport/MP_TOS.pdf"

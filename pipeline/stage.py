@@ -28,6 +28,7 @@ from __future__ import annotations
 import time
 from collections.abc import Mapping, Sequence
 from contextlib import nullcontext
+from dataclasses import asdict
 from importlib.metadata import PackageNotFoundError, version
 from importlib.util import find_spec
 from logging import Logger
@@ -37,19 +38,21 @@ from typing import Any, ClassVar, Protocol
 from solnav.pipeline.config import config_hash
 from solnav.pipeline.errors import PipelineError, SetupError
 from solnav.pipeline.executors import TaskFn, run_tasks
+from solnav.pipeline.hashing import digest_of
+from solnav.pipeline.jsonio import read_json
 from solnav.pipeline.lock import out_dir_lock
 from solnav.pipeline.logs import stage_log
 from solnav.pipeline.outdir import check_out_dir
 from solnav.pipeline.report import RateProgress
-from solnav.pipeline.shards import (
-    claim_out_dir,
-    has_records,
-    load_valid_record,
-    record_path,
-    remove_temporaries,
-)
+from solnav.pipeline.shards import TMP_MARK, ShardInfo, sha256_file, write_json_atomic
 
 EXECUTORS = ("local", "ray")
+CLAIM = "config.json"
+"""The claim: which stage, config and inputs an out dir is bound to (published)."""
+STATE_DIR = "_state"
+"""Completion records, one JSON per unit, and the local input map (never published)."""
+INPUTS_FILE = "inputs.json"
+"""Under ``_state/``: the local ``{absolute path: sha256}`` of the inputs (never published)."""
 
 
 class Unit(Protocol):
@@ -84,6 +87,183 @@ def check_options(executor: str, jobs: int) -> None:
         raise PipelineError(f"-j/--jobs: must be >= 1, got {jobs}")
     if executor == "ray" and find_spec("ray") is None:
         raise SetupError("--executor ray: ray is not installed (pip install 'solnav-pipeline[ray]')")
+
+
+# --- the claim, completion records, temporaries ----------------------------------------------------
+
+
+def record_path(out_dir: Path, shard_id: str) -> Path:
+    return Path(out_dir) / STATE_DIR / f"{shard_id}.json"
+
+
+def write_record(
+    out_dir: Path, shard_id: str, config_hash: str, files: Sequence[ShardInfo], extra: dict
+) -> None:
+    """Mark a shard complete (after its files are in place)."""
+    rec = {"shard": shard_id, "config_hash": config_hash, "files": [asdict(f) for f in files], **extra}
+    write_json_atomic(record_path(out_dir, shard_id), rec)
+
+
+def load_valid_record(
+    out_dir: Path, shard_id: str, config_hash: str, *, verify_hash: bool = True
+) -> dict | None:
+    """The shard's completion record if it exists and its files match it (size, sha256), else None."""
+    p = record_path(out_dir, shard_id)
+    if not p.is_file():
+        return None
+    try:
+        rec = read_json(p)
+    except (OSError, PipelineError):  # a damaged record is no record: the shard is redone
+        return None
+    if not isinstance(rec, dict) or rec.get("config_hash") != config_hash:
+        return None
+    files = rec.get("files", [])
+    if not isinstance(files, list) or not all(isinstance(f, dict) for f in files):
+        return None
+    for f in files:
+        fp = Path(out_dir) / str(f.get("path"))
+        if not fp.is_file() or fp.stat().st_size != f.get("bytes"):
+            return None
+        if verify_hash and sha256_file(fp) != f.get("sha256"):
+            return None
+    return rec
+
+
+def remove_temporaries(out_dir: Path) -> int:
+    """Delete temporary files a killed run left behind; returns how many."""
+    n = 0
+    for p in Path(out_dir).rglob(f".*{TMP_MARK}*"):
+        if p.is_file():
+            p.unlink(missing_ok=True)
+            n += 1
+    return n
+
+
+def claim_out_dir(
+    out_dir: Path,
+    stage: str,
+    config: dict[str, Any],
+    config_hash: str,
+    inputs_hash: str | None = None,
+    inputs: dict[str, str] | None = None,
+    roots: Mapping[str, Path] | None = None,
+    *,
+    results: bool = True,
+) -> bool:
+    """Bind ``out_dir`` to one config and the content of its input files: store them on first use,
+    refuse others later (naming the first input file that changed, when ``inputs`` fingerprints are
+    given). Returns True if the directory was already bound to this config and these inputs (a rerun).
+    ``results``: whether the directory holds results of its claim (completion records, a manifest); a
+    claim without any (a run that stopped before its first unit was done) is replaced, not refused, so a
+    setting or an input file fixed after such a stop runs: nothing of the old claim can mix in.
+
+    ``config.json`` is published, so its config and input names are portable (:mod:`solnav.pipeline.portable`,
+    ``roots`` name the input roots); the ``{absolute path: sha256}`` map the refusal names a file from is
+    kept in ``_state/inputs.json``."""
+    from solnav.pipeline.portable import public
+
+    out_dir = Path(out_dir)
+    p = out_dir / CLAIM
+    if check_claim(out_dir, stage, config_hash, inputs_hash, inputs, results=results):
+        return True
+    doc = {"stage": stage, "config_hash": config_hash, "inputs_sha256": inputs_hash}
+    doc["config"] = public(config, out_dir, roots)
+    if inputs is not None:
+        write_json_atomic(out_dir / STATE_DIR / INPUTS_FILE, inputs)
+        doc["inputs"] = public(inputs, out_dir, roots)
+    write_json_atomic(p, doc)
+    return False
+
+
+def check_claim(
+    out_dir: Path,
+    stage: str,
+    job_hash: str,
+    inputs_hash: str | None,
+    inputs: dict[str, str] | None,
+    *,
+    results: bool,
+    claim: str = CLAIM,
+) -> bool:
+    """The one claim rule of every stage (train's claim file is ``train_config.json``): True when the
+    out dir is bound to this job and these inputs (a rerun); False when it is free (no claim, or the
+    claim of a run that stopped before any result, which the caller replaces); otherwise refused, naming
+    the other config or the first input file that changed."""
+    from solnav.pipeline.outdir import read_claim
+
+    p = Path(out_dir) / claim
+    if not p.is_file():
+        return False
+    problem = _claim_problem(Path(out_dir), read_claim(p), stage, job_hash, inputs_hash, inputs)
+    if problem is None:
+        return True
+    if results:
+        raise PipelineError(problem)
+    return False
+
+
+def _claim_problem(
+    out_dir: Path,
+    prev: dict[str, Any],
+    stage: str,
+    config_hash: str,
+    inputs_hash: str | None,
+    inputs: dict[str, str] | None,
+) -> str | None:
+    """Why the claim ``prev`` is not this run's (another stage or config, other input files), or None."""
+    from solnav.pipeline.hashing import first_change
+
+    if prev["config_hash"] != config_hash or prev["stage"] != stage:
+        return (
+            f"{out_dir}: holds a {prev['stage']} run with config hash {prev['config_hash']}, "
+            f"this config hashes to {config_hash}; use another out dir or remove it (outputs never mix)"
+        )
+    before = _local_inputs(out_dir, prev)
+    recorded = prev.get("inputs_sha256") or (digest_of(before) if before is not None else None)
+    if recorded == inputs_hash:
+        return None
+    what = (
+        first_change(before, inputs)
+        if before is not None and inputs is not None
+        else f"inputs sha256 {prev.get('inputs_sha256')}, now {inputs_hash}"
+    )
+    return (
+        f"{out_dir}: was written from other input files ({what}); use another out dir or remove it "
+        "(it is never reported up to date for changed inputs)"
+    )
+
+
+def has_records(out_dir: Path, finals: Sequence[str] = ()) -> bool:
+    """Whether ``out_dir`` holds one of a stage's ``finals`` (a corpus's manifest) or any completion
+    record, whatever config they were written for (an unreadable file under ``_state/`` counts: never
+    assume it away)."""
+    out_dir = Path(out_dir)
+    if any((out_dir / name).is_file() for name in finals):
+        return True
+    for path in (out_dir / STATE_DIR).rglob("*.json"):
+        if path == out_dir / STATE_DIR / INPUTS_FILE:
+            continue
+        try:
+            doc = read_json(path)
+        except (OSError, PipelineError):
+            return True
+        if isinstance(doc, dict) and "shard" in doc:
+            return True
+    return False
+
+
+def _local_inputs(out_dir: Path, prev: dict[str, Any]) -> dict[str, str] | None:
+    """The ``{absolute path: sha256}`` map an output was written from (``_state/inputs.json``; outputs
+    written before it existed keep it in ``config.json``)."""
+    local = out_dir / STATE_DIR / INPUTS_FILE
+    published = prev.get("inputs")
+    if published is None and isinstance(prev.get("data_sha256"), dict):  # train's claim before "inputs"
+        published = {**prev["data_sha256"], **(prev.get("model_sha256") or {})}
+    try:
+        doc = read_json(local) if local.is_file() else published
+    except (OSError, PipelineError):
+        doc = published
+    return doc if isinstance(doc, dict) else None
 
 
 class BatchStage:
@@ -135,7 +315,7 @@ class BatchStage:
 
     def has_results(self) -> bool:
         """Whether the out dir holds results of its claim (a claim without any is replaced, not
-        refused: see :func:`~solnav.pipeline.shards.claim_out_dir`)."""
+        refused: see :func:`claim_out_dir`)."""
         return has_records(self.out)
 
     def is_done(self, unit: Any) -> bool:

@@ -25,14 +25,14 @@ from typing import Any
 import numpy as np
 
 from solnav.pipeline.config import to_dict
-from solnav.pipeline.corpus import Corpus, FrameStore, row_noise
+from solnav.pipeline.corpus import MANIFEST, Corpus, FrameStore, row_noise
 from solnav.pipeline.episodes import inside
 from solnav.pipeline.errors import PipelineError
 from solnav.pipeline.obs.actions import ACTION_NAMES
 from solnav.pipeline.obs.grids import frame_to_json
 from solnav.pipeline.obs.noise import apply_noise
 from solnav.pipeline.obs.prompt import PromptConfig, action_steps, frame_steps, shown_frames
-from solnav.pipeline.shards import read_table, shard_files, write_text_atomic
+from solnav.pipeline.shards import write_text_atomic
 
 MPCAT40_HEX: dict[str, str] = {
     "void": "#ffffff", "wall": "#aec7e8", "floor": "#708090", "chair": "#98df8a", "door": "#c5b0d5",
@@ -78,13 +78,9 @@ def _first(corpus: Corpus) -> dict[str, Any]:
 
 
 def _row(corpus: Corpus, sample_id: str) -> dict[str, Any]:
-    for split in corpus.splits:
-        if not sample_id.startswith(f"{split}/"):
-            continue
-        for f in corpus.sample_files(split):
-            t = read_table(f, filters=[("sample_id", "==", sample_id)])
-            if t.num_rows:
-                return t.to_pylist()[0]
+    row = corpus.find_sample(sample_id)
+    if row is not None:
+        return row
     raise PipelineError(f"{corpus.root}: sample {sample_id!r} not found (ids look like 'train/12/0')")
 
 
@@ -174,23 +170,20 @@ def _scene_file(corpus: Corpus, scene: str, scenes: Path) -> Path:
             found = Path(path) if Path(path).is_absolute() else scenes / rel
             if not inside(found, scenes):
                 raise PipelineError(
-                    f"{corpus.root}/manifest.json: scene file {path!r} is outside --scenes {scenes}"
+                    f"{corpus.root / MANIFEST}: scene file {path!r} is outside --scenes {scenes}"
                 )
             if found.is_file():
                 return found
             raise PipelineError(f"--scenes: {found} not found (the corpus was rendered from {path})")
-    raise PipelineError(f"{corpus.root}: manifest.json names no scene file for scene {scene!r}")
+    raise PipelineError(f"{corpus.root / MANIFEST} names no scene file for scene {scene!r}")
 
 
 def _pose(corpus: Corpus, row: dict[str, Any]) -> Any:
     from solnav.pipeline.sim.base import Pose
 
-    filters = [("frames_key", "==", row["frames_key"]), ("step", "==", int(row["step"]))]
-    for f in shard_files(corpus.root, "frames", str(row["split"])):
-        t = read_table(f, columns=["position", "yaw"], filters=filters)
-        if t.num_rows:
-            r = t.to_pylist()[0]
-            return Pose(np.asarray(r["position"], dtype=np.float64), float(r["yaw"]))
+    r = corpus.frame_row(str(row["split"]), row["frames_key"], int(row["step"]), ["position", "yaw"])
+    if r is not None:
+        return Pose(np.asarray(r["position"], dtype=np.float64), float(r["yaw"]))
     raise PipelineError(f"{corpus.root}: no frame {row['frames_key']} step {row['step']}")
 
 

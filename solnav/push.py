@@ -13,6 +13,7 @@ import re
 from pathlib import Path
 from typing import Any
 
+from solnav.pipeline.corpus import MANIFEST
 from solnav.pipeline.errors import PipelineError
 from solnav.pipeline.hashing import file_sha256
 from solnav.pipeline.jsonio import read_json
@@ -33,7 +34,7 @@ def repo_type(out: Path) -> str:
         if not (out / "adapter_config.json").is_file():
             raise PipelineError(f"{out}: training did not finish (no adapter_config.json); nothing to push")
         return "model"
-    manifest = out / "manifest.json"
+    manifest = out / MANIFEST
     if not manifest.is_file():
         raise PipelineError(
             f"{out}: no manifest.json or train_config.json (not a finished corpus or checkpoint)"
@@ -69,7 +70,7 @@ def verify(out: Path, kind: str) -> None:
                 raise PipelineError(f"{out / name}: missing; the checkpoint is incomplete")
         read_json(out / "adapter_config.json")
         return
-    shards = read_json(out / "manifest.json").get("shards")
+    shards = read_json(out / MANIFEST).get("shards")
     if not isinstance(shards, list) or not all(isinstance(s, dict) and "path" in s for s in shards):
         raise PipelineError(f"{out / 'manifest.json'}: field 'shards': expected a list of shard records")
     for s in shards:

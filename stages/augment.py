@@ -25,10 +25,10 @@ import hashlib
 import json
 import os
 import re
-import shutil
 from collections import Counter
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -36,7 +36,18 @@ import pyarrow as pa
 import pyarrow.compute as pc
 
 from solnav.pipeline.config import to_dict
-from solnav.pipeline.corpus import Corpus, FrameStore, check_labels, shard_split
+from solnav.pipeline.corpus import (
+    MANIFEST,
+    Corpus,
+    CorpusStage,
+    CorpusWriter,
+    FrameStore,
+    check_labels,
+    manifest_core,
+    publish,
+    shard_split,
+    unit_records,
+)
 from solnav.pipeline.datacard import languages, schema_section, sources_section, usage_section
 from solnav.pipeline.errors import PipelineError
 from solnav.pipeline.hashing import digest_of, fingerprints
@@ -48,30 +59,23 @@ from solnav.pipeline.shards import (
     SAMPLES_SCHEMA,
     SCHEMA_VERSION,
     TIMED_INSTRUCTION,
-    ShardInfo,
-    ShardWriter,
     WriterOptions,
     dataset_card,
     frames_schema,
-    load_manifest_json,
-    load_valid_record,
     num_rows,
     open_shard,
     read_table,
-    sha256_file,
     shard_files,
     shard_schemas,
     size_category,
     validate_schema,
     with_timed_instruction,
     write_json_atomic,
-    write_manifest,
-    write_record,
-    write_text_atomic,
 )
 from solnav.pipeline.spec import ObservationSpec, spec_markdown
-from solnav.pipeline.stage import BatchStage, identity_hash, package_version
+from solnav.pipeline.stage import STATE_DIR, identity_hash, load_valid_record
 from solnav.stages.paraphrase import ParaphraseConfig, ParaphraseOutcome, paraphrase_instructions
+from solnav.stages.sources import get_source, source_names
 
 STAGE = "augment"
 ORIGINAL = "original"
@@ -354,18 +358,15 @@ def augment_shard(task: ShardTask, tick: Any) -> dict[str, Any]:
     timed = TIMED_INSTRUCTION.name in open_shard(shard.path).schema_arrow.names  # an RxR-CE corpus
     schema = with_timed_instruction(AUGMENTED_SAMPLES_SCHEMA) if timed else AUGMENTED_SAMPLES_SCHEMA
     columns = SAMPLES_SCHEMA.names + ([TIMED_INSTRUCTION.name] if timed else [])
-    writer = ShardWriter(out, shard.rel, schema, deriver.cfg.parquet)
-    try:
+    with CorpusWriter(out, shard.shard_id, chash, deriver.cfg.parquet) as unit:
+        writer = unit.open(shard.rel, schema)
         for group in task.corpus.sample_groups(shard.path, columns):
             rows: list[dict[str, Any]] = []
             for row in group:
                 rows += deriver.rows(row, augment, counts, shard.path)
             writer.write(pa.Table.from_pylist(rows, schema=schema))
             tick(len(group))
-        info = writer.close()
-    except BaseException:
-        writer.abort()
-        raise
+        unit.close()
     extra = {
         "split": shard.split,
         "augmented": augment,
@@ -378,7 +379,7 @@ def augment_shard(task: ShardTask, tick: Any) -> dict[str, Any]:
         "skipped": counts.skipped,
         "paraphrase_incomplete": task.retry,
     }
-    write_record(out, shard.shard_id, chash, [info], extra)
+    unit.record(extra)
     return extra
 
 
@@ -400,19 +401,10 @@ def augment_unit(task: ShardTask | CopyTask, tick: Any) -> dict[str, Any]:
 
 
 def _copy_shard(shard: InputShard, out: Path, chash: str) -> None:
-    """Frames pass through unchanged: a hard link where the filesystem allows, else a copy; atomic."""
-    dest = out / shard.rel
-    dest.parent.mkdir(parents=True, exist_ok=True)
-    tmp = dest.with_name(f".{dest.name}.tmp-{os.getpid()}")
-    tmp.unlink(missing_ok=True)
-    try:
-        os.link(shard.path, tmp)
-    except OSError:
-        shutil.copyfile(shard.path, tmp)
-    os.replace(tmp, dest)
-    meta = open_shard(dest).metadata
-    info = ShardInfo(shard.rel, meta.num_rows, dest.stat().st_size, sha256_file(dest), meta.num_row_groups)
-    write_record(out, shard.shard_id, chash, [info], {"split": shard.split, "copied_from": str(shard.path)})
+    """Frames pass through unchanged (linked or copied, atomically), with their own record."""
+    unit = CorpusWriter(out, shard.shard_id, chash, WriterOptions())
+    unit.link(shard.rel, shard.path)
+    unit.record({"split": shard.split, "copied_from": str(shard.path)})
 
 
 # --- the stage -------------------------------------------------------------------------------------------
@@ -431,7 +423,7 @@ def _instructions(shards: Sequence[InputShard]) -> list[tuple[str, str]]:
     return list(seen.items())
 
 
-class AugmentStage(BatchStage):
+class AugmentStage(CorpusStage):
     """Units: every samples shard of the written splits (augmented, or copied with provenance columns)
     and every frames shard (passed through). Paraphrases are made once, for all pending shards."""
 
@@ -475,7 +467,7 @@ class AugmentStage(BatchStage):
         identity = {**stored, "paraphrase": self.pcfg.identity()}
         shards = [*self.samples, *self.frames]
         # the input's manifest too: its spec and prompt config decide the rows written
-        read = [s.path for s in shards] + [p for p in [inp / "manifest.json"] if p.is_file()]
+        read = [s.path for s in shards] + [p for p in [inp / MANIFEST] if p.is_file()]
         prints = fingerprints(read)
         roots = {"input": Path(cfg.input)}
         self.input_entries = [
@@ -490,16 +482,17 @@ class AugmentStage(BatchStage):
         self.chash = identity_hash({k: v for k, v in identity.items() if k != "verify_prompts"})
         # Completion records bind to the config; the out dir's claim binds it to the input shards' content.
         super().__init__(out, stored, self.chash, digest_of(prints), prints, roots)
-        self.state = out / "_state" / "paraphrase.json"
+        self.state = out / STATE_DIR / "paraphrase.json"
         self.paraphrase_summary: dict[str, Any] = {}
 
     def plan(self) -> list[InputShard]:
         return self.samples + self.frames
 
     def up_to_date(self, plan: Sequence[InputShard]) -> dict[str, Any] | None:
-        if not (self.out / "manifest.json").is_file():
+        manifest = self.finished_manifest()
+        if manifest is None:
             return None
-        summary = _summary(self.out, load_manifest_json(self.out), 0, len(plan), "up to date")
+        summary = _summary(self.out, manifest, 0, len(plan), "up to date")
         # this run asked nothing; the manifest keeps the counts of the run that wrote the output
         summary["paraphrase"] = {**summary["paraphrase"], "calls": 0, "cache_hits": 0, "errors": {}}
         return summary
@@ -541,22 +534,21 @@ class AugmentStage(BatchStage):
         self, plan: Sequence[InputShard], results: list[Any], *, written: int, reused: int, work_s: float
     ) -> dict[str, Any]:
         cfg, pcfg = self.cfg, self.pcfg
-        identity = (self.stored, self.chash, self.job_hash, self.input_entries, self.inputs_hash or "")
-        manifest = _build_manifest(cfg, *identity, self.samples, self.frames, self.corpus.manifest)
-        spec = output_spec(self.corpus, cfg, self.prompt_cfg)
-        if spec is not None:
-            manifest["observation_spec"] = spec.to_dict()
+        units = list(self.samples) + list(self.frames)
+        records = unit_records(self.out, [s.shard_id for s in units], self.job_hash, STAGE)
+        manifest = manifest_core(self, records, output_spec(self.corpus, cfg, self.prompt_cfg))
+        manifest.update(_rows(cfg, units, records, self.corpus.manifest))
         manifest["paraphrase"] = {
             "backend": pcfg.backend,
             "model": pcfg.model if pcfg.enabled else "",
             "variants": pcfg.variants if pcfg.enabled else 0,
             **self.paraphrase_summary,
         }
-        write_manifest(self.out, public(manifest, self.out, self.roots))
-        manifest = load_manifest_json(self.out)
         frame_splits = sorted({f.split for f in self.frames})
-        card = _card(manifest, self.out, self.written_splits, frame_splits, self.corpus)
-        write_text_atomic(self.out / "README.md", card)
+        card = partial(_card, out=self.out, sample_splits=self.written_splits, frame_splits=frame_splits)
+        manifest = publish(
+            self.out, public(manifest, self.out, self.roots), partial(card, corpus=self.corpus)
+        )
         status = "augmented" if not reused else f"resumed ({reused} shards reused)"
         return _summary(self.out, manifest, written, reused, status)
 
@@ -590,25 +582,16 @@ def _load(path: Path) -> dict[str, Any]:
         return {}
 
 
-def _build_manifest(
+def _rows(
     cfg: AugmentConfig,
-    stored: dict[str, Any],
-    chash: str,
-    job_hash: str,
-    inputs: list[dict[str, Any]],
-    inputs_hash: str,
-    samples: Sequence[InputShard],
-    frames: Sequence[InputShard],
+    units: Sequence[InputShard],
+    records: Sequence[dict[str, Any]],
     in_manifest: dict[str, Any] | None,
 ) -> dict[str, Any]:
-    shards: list[dict[str, Any]] = []
+    """What augment's manifest adds to the core: the input it read, rows by split and kind, skips."""
     rows: dict[str, Counter] = {}
     skipped: list[dict[str, str]] = []
-    for s in list(samples) + list(frames):
-        rec = load_valid_record(cfg.out, s.shard_id, job_hash, verify_hash=False)
-        if rec is None:
-            raise PipelineError(f"{cfg.out}: shard {s.shard_id} has no valid completion record after augment")
-        shards += [{k: f[k] for k in ("path", "rows", "bytes", "sha256", "row_groups")} for f in rec["files"]]
+    for s, rec in zip(units, records, strict=True):
         if s.kind == "samples":
             rows.setdefault(s.split, Counter()).update(rec["rows"])
             skipped += rec["skipped"]
@@ -617,18 +600,11 @@ def _build_manifest(
         totals.update(c)
     rule = "noise_copies x (originals + paraphrased)" if cfg.noise_variants else "noise_copies x originals"
     return {
-        "stage": STAGE,
-        "package_version": package_version(),
-        "config": stored,
-        "config_hash": chash,
-        "inputs_sha256": inputs_hash,
         "input": {
             "dir": portable_name(cfg.input, Path(cfg.out)),  # relative to this output dir
             "stage": (in_manifest or {}).get("stage"),
             "config_hash": (in_manifest or {}).get("config_hash"),
         },
-        "inputs": inputs,
-        "shards": shards,
         "rows": {split: dict(c) for split, c in sorted(rows.items())},
         "counts": {**dict(totals), "skipped": len(skipped), "skipped_by_reason": _reasons(skipped)},
         "row_formula": f"total = originals + paraphrased + noisy; noisy = {rule}",
@@ -642,7 +618,7 @@ def _reasons(skipped: list[dict[str, str]]) -> dict[str, int]:
 
 
 def _card(
-    manifest: dict[str, Any], out: Path, sample_splits: list[str], frame_splits: list[str], corpus: Corpus
+    manifest: dict[str, Any], *, out: Path, sample_splits: list[str], frame_splits: list[str], corpus: Corpus
 ) -> str:
     """The augmented corpus's card: the input's metadata and sources, what augment added, loading."""
     c, p = manifest["counts"], manifest["paraphrase"]
@@ -670,7 +646,7 @@ Rows: {c.get("originals", 0)} originals, {c.get("paraphrased", 0)} paraphrased, 
 
 {spec}
 
-{sources_section(dataset)}
+{sources_section(*_citation(dataset))}
 
 {usage_section(list(schemas), sample_splits[0])}
 
@@ -692,6 +668,11 @@ Rows: {c.get("originals", 0)} originals, {c.get("paraphrased", 0)} paraphrased, 
         meta,
         schemas,
     )
+
+
+def _citation(dataset: str) -> tuple[str, str]:
+    """The card's source line for the input's format (another tool's corpus: its own name)."""
+    return get_source(dataset).citation if dataset in source_names() else (dataset, "")
 
 
 def _summary(out: Path, manifest: dict[str, Any], written: int, reused: int, status: str) -> dict[str, Any]:
@@ -722,5 +703,5 @@ def _summary(out: Path, manifest: dict[str, Any], written: int, reused: int, sta
         },
         "shards_written": written,
         "shards_reused": reused,
-        "manifest": str(out / "manifest.json"),
+        "manifest": str(out / MANIFEST),
     }

@@ -16,7 +16,8 @@ from solnav.pipeline.obs.actions import Action
 from solnav.pipeline.sim import make_simulator
 from solnav.pipeline.sim.base import Pose
 from solnav.pipeline.sim.replay import pose_track, usable_locations
-from solnav.stages.convert import ConvertConfig, _color_table, _replay, drift, group_trajectories
+from solnav.stages.convert import ConvertConfig, _color_table, drift, group_trajectories
+from solnav.stages.sources.vlnce import _replay
 
 from conftest import DEMO_MANIFEST, demo_overrides
 

@@ -276,15 +276,20 @@ def _edit_instruction(shard: Path) -> None:
 
 
 def test_train_is_never_already_trained_on_an_edited_shard(demo_convert: Path, tmp_path: Path) -> None:
-    from solnav.pipeline.config import config_hash
-    from solnav.train.run import TrainConfig, _finished, data_fingerprints
+    from solnav.train.run import TrainConfig, _finished, data_fingerprints, model_fingerprints
+    from solnav.train.run import train_identity as config_hash
 
     corpus = tmp_path / "corpus"
     shutil.copytree(demo_convert, corpus)
     cfg = TrainConfig(data=[corpus], out=tmp_path / "train")
     chash = config_hash(cfg)
     (tmp_path / "train").mkdir()
-    record = {"stage": "train", "config_hash": chash, "data_sha256": data_fingerprints(cfg.data, cfg.out)}
+    record = {
+        "stage": "train",
+        "config_hash": chash,
+        "data_sha256": data_fingerprints(cfg.data, cfg.out),
+        "model_sha256": model_fingerprints(cfg.model, cfg.out),
+    }
     (tmp_path / "train" / "train_config.json").write_text(json.dumps(record))
     (tmp_path / "train" / "metrics.json").write_text(json.dumps({"summary": {"steps": 1}}))
     assert _finished(cfg, chash)["skipped"] == "already trained with this config"

@@ -14,15 +14,12 @@ from solnav.pipeline.errors import PipelineError
 from solnav.pipeline.shards import (
     ShardWriter,
     WriterOptions,
-    claim_out_dir,
     dataset_card,
     frames_schema,
-    load_valid_record,
-    remove_temporaries,
     validate_schema,
-    write_record,
     write_shard,
 )
+from solnav.pipeline.stage import claim_out_dir, load_valid_record, remove_temporaries, write_record
 
 RES = (6, 4, 2)
 

@@ -268,7 +268,8 @@ def stair_trajectory(two_storey: Path, tmp_path_factory: pytest.TempPathFactory)
 
 @pytest.mark.parametrize("replay", ["pose", "simulate"])
 def test_convert_replays_a_two_storey_trajectory(stair_trajectory, replay: str) -> None:
-    from solnav.stages.convert import _color_table, _replay, drift
+    from solnav.stages.convert import _color_table, drift
+    from solnav.stages.sources.vlnce import _replay
 
     cfg, traj = stair_trajectory
     sim = MeshSimulator(cfg.sim)
@@ -282,7 +283,8 @@ def test_convert_replays_a_two_storey_trajectory(stair_trajectory, replay: str) 
 
 
 def test_rederived_actions_reach_the_goal_on_the_other_floor(stair_trajectory) -> None:
-    from solnav.stages.convert import _color_table, _replay
+    from solnav.stages.convert import _color_table
+    from solnav.stages.sources.vlnce import _replay
 
     cfg, traj = stair_trajectory
     cfg = dataclasses.replace(cfg, actions="rederive", replay="simulate")

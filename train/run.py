@@ -26,21 +26,22 @@ from typing import Any, Literal
 
 import numpy as np
 
-from solnav.pipeline.config import config_hash, from_dict, to_dict
-from solnav.pipeline.corpus import Corpus
+from solnav.pipeline.config import from_dict, to_dict
+from solnav.pipeline.corpus import MANIFEST, Corpus
 from solnav.pipeline.errors import PipelineError, SetupError, naming
-from solnav.pipeline.hashing import fingerprints, first_change, local_files
+from solnav.pipeline.hashing import digest_of, fingerprints, local_files
 from solnav.pipeline.jsonio import read_json
 from solnav.pipeline.lock import out_dir_lock
 from solnav.pipeline.logs import LOGGER, stage_log
 from solnav.pipeline.obs.actions import ACTION_NAMES
 from solnav.pipeline.obs.noise import NoiseConfig
 from solnav.pipeline.obs.prompt import PROMPT_PARTS, PromptConfig, prompt_parts
-from solnav.pipeline.outdir import check_out_dir, read_claim
+from solnav.pipeline.outdir import check_out_dir
 from solnav.pipeline.portable import portable_name, public
 from solnav.pipeline.report import heading, make_console
-from solnav.pipeline.shards import num_rows, read_table, shard_files, write_json_atomic, write_text_atomic
+from solnav.pipeline.shards import shard_files, write_json_atomic, write_text_atomic
 from solnav.pipeline.spec import SPEC_FILE
+from solnav.pipeline.stage import check_claim, identity_hash
 from solnav.train.card import (
     base_model_record,
     checkpoint_spec,
@@ -275,17 +276,7 @@ def needs_frames(
     and the auxiliary targets read the frames too."""
     if cfg.noise or cfg.part_dropout or cfg.aux_previous:
         return True
-    for c in corpora:
-        if not c.stored_matches(want):
-            return True
-        for s in splits:
-            if any(num_rows(f) and _nulls(f) for f in c.sample_files(s)):
-                return True
-    return False
-
-
-def _nulls(path: Path) -> int:
-    return read_table(path, columns=["prompt"]).column("prompt").null_count
+    return any(c.needs_frames(want, splits) for c in corpora)
 
 
 def _console(progress: bool) -> Any:
@@ -294,38 +285,31 @@ def _console(progress: bool) -> Any:
 
 
 def _finished(cfg: TrainConfig, chash: str) -> dict[str, Any] | None:
-    """A finished run's summary; refuses an out dir bound to another config or other data once it holds
-    results (a checkpoint, metrics); a claim without any (a run that stopped before its first
-    checkpoint) is simply trained again."""
+    """A finished run's summary, else None (train, resuming from the last checkpoint). The claim is
+    ``train_config.json`` under the one claim rule of every stage (``pipeline.stage.check_claim``):
+    an out dir bound to another config or other data is refused once it holds results (a checkpoint,
+    metrics); a claim without any (a run that stopped before its first checkpoint) is trained again."""
     out = Path(cfg.out)
-    cfg_path = out / CONFIG_FILE
-    if not cfg_path.is_file():
-        return None
-    prev = read_claim(cfg_path)
     started = (out / "metrics.json").is_file() or any((out / "checkpoints").glob("checkpoint-*"))
-    if prev.get("config_hash") != chash and started:
-        raise PipelineError(
-            f"{out}: holds a train run with config hash {prev.get('config_hash')}, this config hashes to "
-            f"{chash}; use another train.out or remove it"
-        )
-    if not started:
-        return None
-    for key, what, now in (
-        ("data_sha256", "data", data_fingerprints(cfg.data, out)),
-        ("model_sha256", "a base model", model_fingerprints(cfg.model, out)),
-    ):
-        recorded = prev.get(key)
-        if isinstance(recorded, dict) and recorded != now:
-            raise PipelineError(
-                f"{out}: was trained on other {what} ({first_change(recorded, now)}); use another train.out "
-                "or remove it (a changed input is never reported as already trained)"
-            )
-    if not (out / "metrics.json").is_file():
+    inputs = train_inputs(cfg)
+    rerun = check_claim(out, "train", chash, digest_of(inputs), inputs, results=started, claim=CONFIG_FILE)
+    if not rerun or not (out / "metrics.json").is_file():
         return None
     summary = read_json(out / "metrics.json").get("summary")
     if not isinstance(summary, dict):
         return None  # an unfinished or damaged record: train (resuming from the last checkpoint)
     return {**summary, "out": str(out), "skipped": "already trained with this config"}
+
+
+def train_identity(cfg: TrainConfig) -> str:
+    """The job identity of a training run: its config without ``out`` (the rule of every stage); the
+    data and base model are identified by content beside it (:func:`train_inputs`)."""
+    return identity_hash(to_dict(cfg))
+
+
+def train_inputs(cfg: TrainConfig) -> dict[str, str]:
+    """Every file training reads, by content, under portable names: the corpora and a local base model."""
+    return {**data_fingerprints(cfg.data, Path(cfg.out)), **model_fingerprints(cfg.model, Path(cfg.out))}
 
 
 def data_fingerprints(data: Sequence[Path], out: Path) -> dict[str, str]:
@@ -335,7 +319,7 @@ def data_fingerprints(data: Sequence[Path], out: Path) -> dict[str, str]:
     local path."""
     files: list[Path] = []
     for d in map(Path, data):
-        files += [d / "manifest.json"] if (d / "manifest.json").is_file() else []
+        files += [d / MANIFEST] if (d / MANIFEST).is_file() else []
         files += shard_files(d, "samples") + shard_files(d, "frames")
     roots = {f"data{i}": Path(d) for i, d in enumerate(data)}
     return {portable_name(p, out, roots): h for p, h in fingerprints(files).items()}
@@ -585,6 +569,7 @@ def _resolved(cfg: TrainConfig, chash: str, prep: _Prepared, spec: Any) -> dict[
         "data": [data_record(c) for c in prep.corpora],
         "data_sha256": data_fingerprints(cfg.data, Path(cfg.out)),
         "model_sha256": model_fingerprints(cfg.model, Path(cfg.out)),
+        "inputs_sha256": digest_of(train_inputs(cfg)),
         # readers refuse the checkpoint if it is gone, rather than skip the spec check
         "observation_spec": SPEC_FILE if spec is not None else None,
     }
@@ -656,7 +641,7 @@ def run(
     """Train, select the best checkpoint, save it, score it; returns the summary (also in metrics.json).
     The out dir is locked for the run: in a multi-process run (``accelerate launch``, ``torchrun``) rank 0
     holds the lock and every rank stops with its refusal; rank 0 releases it after every rank is done."""
-    chash = config_hash(cfg)
+    chash = train_identity(cfg)
     main = os.environ.get("RANK", "0") == "0"
     if main:
         check_out_dir(Path(cfg.out), "train", claim=CONFIG_FILE)

@@ -27,6 +27,7 @@ from typing import Any
 
 import numpy as np
 
+from solnav.pipeline.corpus import MANIFEST
 from solnav.pipeline.episodes import Episode, read_split
 from solnav.pipeline.sim import make_simulator
 from solnav.pipeline.sim.base import CameraConfig, Pose, SimConfig, Simulator, resolve_sim
@@ -292,7 +293,7 @@ def convert_check(root: Path, work: Path, splits: list[str], limit: int) -> dict
             sim=SimConfig(backend=backend, preset="r2r_ce", render="sparse"),  # type: ignore[arg-type]
         )  # fmt: skip
         run(cfg, progress=False)
-        manifest = json.loads((cfg.out / "manifest.json").read_text())
+        manifest = json.loads((cfg.out / MANIFEST).read_text())
         outs[backend] = cfg.out
         corpus = Corpus.open(cfg.out)
         labels = np.concatenate([labels_of(load_samples([corpus], s)) for s in splits])
