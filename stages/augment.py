@@ -21,11 +21,8 @@ Shards are published atomically with completion records, so a rerun redoes only 
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
-import re
-from collections import Counter
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from functools import partial
@@ -48,38 +45,32 @@ from solnav.pipeline.corpus import (
     shard_split,
     unit_records,
 )
-from solnav.pipeline.datacard import languages, schema_section, sources_section, usage_section
 from solnav.pipeline.errors import PipelineError
 from solnav.pipeline.hashing import digest_of, fingerprints
 from solnav.pipeline.obs.noise import NoiseConfig
-from solnav.pipeline.obs.prompt import PromptConfig, PromptTemplate
+from solnav.pipeline.obs.prompt import PromptConfig
 from solnav.pipeline.portable import portable_name, public
 from solnav.pipeline.shards import (
-    CARD_LICENSE,
     SAMPLES_SCHEMA,
     SCHEMA_VERSION,
     TIMED_INSTRUCTION,
     WriterOptions,
-    dataset_card,
     frames_schema,
     num_rows,
     open_shard,
     read_table,
     shard_files,
-    shard_schemas,
-    size_category,
     validate_schema,
     with_timed_instruction,
     write_json_atomic,
 )
-from solnav.pipeline.spec import ObservationSpec, spec_markdown
+from solnav.pipeline.spec import ObservationSpec
 from solnav.pipeline.stage import STATE_DIR, identity_hash, load_valid_record
+from solnav.stages.augment_manifest import augment_card, augment_summary, manifest_rows
+from solnav.stages.augment_rows import ORIGINAL, Deriver, ShardCounts
 from solnav.stages.paraphrase import ParaphraseConfig, ParaphraseOutcome, paraphrase_instructions
-from solnav.stages.sources import get_source, source_names
 
 STAGE = "augment"
-ORIGINAL = "original"
-NO_NOISE_SEED = -1
 """``noise_seed`` of a row without noise (its ``noise`` is ``{}``)."""
 
 AUGMENTED_SAMPLES_SCHEMA = pa.schema(
@@ -97,8 +88,6 @@ AUGMENTED_SAMPLES_SCHEMA = pa.schema(
     },
 )
 """samples/ written by augment: the convert schema plus the four provenance columns."""
-
-_SHARD_NAME = re.compile(r"^(?P<split>.+)-(?P<index>\d{5})-of-(?P<count>\d{5})\.parquet$")
 
 
 def _default_cache() -> Path:
@@ -190,145 +179,6 @@ def resolve_prompt_config(cfg: AugmentConfig, corpus: Corpus, style: str | None)
     return PromptConfig(style=style) if style else PromptConfig()
 
 
-def noisy_prompt(
-    corpus: Corpus, row: dict[str, Any], noise: NoiseConfig, seed: int, cfg: PromptConfig, store: FrameStore
-) -> str:
-    """The prompt of a noisy row: what :meth:`Corpus.render` gives for the row's ``noise`` / ``noise_seed``
-    (so train and every reader re-create it from the frames)."""
-    return corpus.render(row, cfg, store, noise=(noise, seed))
-
-
-def noise_seed(seed: int, sample_id: str) -> int:
-    """A row's noise seed: 63 bits of sha256(seed, sample_id), so every copy draws its own noise."""
-    digest = hashlib.sha256(f"{seed}\x00{sample_id}".encode()).digest()
-    return int.from_bytes(digest[:8], "little") & ((1 << 63) - 1)
-
-
-@dataclass
-class _ShardCounts:
-    originals: int = 0
-    paraphrased: int = 0
-    noisy: int = 0
-    skipped: list[dict[str, str]] = field(default_factory=list)
-
-    @property
-    def total(self) -> int:
-        return self.originals + self.paraphrased + self.noisy
-
-
-class _Deriver:
-    """Builds the rows of one samples shard."""
-
-    def __init__(
-        self,
-        cfg: AugmentConfig,
-        prompt_cfg: PromptConfig,
-        corpus: Corpus,
-        store: FrameStore | None,
-        variants: dict[str, list[str]],
-        source: str,
-    ) -> None:
-        self.cfg = cfg
-        self.prompt_cfg = prompt_cfg
-        self.corpus = corpus
-        self.store = store
-        self.variants = variants
-        self.source = source
-        self.noise_text = json.dumps(to_dict(cfg.noise), sort_keys=True)
-        self.verified = False
-
-    def _template(self, row: dict[str, Any]) -> PromptTemplate:
-        """The row's clean prompt with a placeholder for the instruction (shared by its paraphrases)."""
-        if self.store is None:
-            raise _RowProblem("no_frames", "the input has no frames shards")
-        try:
-            return self.corpus.template(row, self.prompt_cfg, self.store)
-        except PipelineError as exc:
-            raise _RowProblem("no_frames", str(exc)) from None
-
-    def rows(
-        self, row: dict[str, Any], augment: bool, counts: _ShardCounts, path: Path
-    ) -> list[dict[str, Any]]:
-        """The original row and (if ``augment``) its variants and noise copies."""
-        base = {
-            **row,
-            "source_sample_id": row["sample_id"],
-            "instruction_source": ORIGINAL,
-            "noise": "{}",
-            "noise_seed": NO_NOISE_SEED,
-        }
-        out = [base]
-        counts.originals += 1
-        variants = list(self.variants.get(row["instruction"], ())) if augment else []
-        copies = self.cfg.noise_copies if augment else 0
-        missing = row["prompt"] is None
-        verify = self.cfg.verify_prompts and not self.verified and not missing and self.store is not None
-        template = None
-        if self.cfg.write_prompt and (variants or copies or missing or verify):
-            try:
-                if self.store is None:
-                    raise _RowProblem("no_frames", "the input has no frames shards")
-                if variants or missing or verify:
-                    template = self._template(row)
-            except _RowProblem as exc:
-                if variants or copies or missing:
-                    counts.skipped.append(
-                        {"sample_id": row["sample_id"], "reason": exc.reason, "detail": str(exc)}
-                    )
-                return out
-        if verify and template is not None:
-            if template.fill(row["instruction"]) != row["prompt"]:
-                raise PipelineError(
-                    f"{path}: sample {row['sample_id']}: field 'prompt': re-rendering it from frames with "
-                    f"prompt config {to_dict(self.prompt_cfg)} gives a different text; set augment.prompt "
-                    "to the config the input was rendered with (or augment.verify_prompts = false)"
-                )
-            self.verified = True
-        if template is not None and missing:
-            base["prompt"] = template.fill(row["instruction"])
-        clean = [base]
-        for k, text in enumerate(variants, start=1):
-            clean.append(
-                {
-                    **base,
-                    "sample_id": f"{row['sample_id']}#p{k}",
-                    "instruction_id": f"{row['instruction_id']}#p{k}",
-                    "instruction": text,
-                    "instruction_source": self.source,
-                    # the narration's word timings are the original instruction's, not a paraphrase's
-                    **({"timed_instruction": None} if "timed_instruction" in base else {}),
-                    "prompt": template.fill(text) if template is not None else None,
-                }
-            )
-        counts.paraphrased += len(clean) - 1
-        out += clean[1:]
-        for c in clean if self.cfg.noise_variants else clean[:1]:
-            for j in range(1, copies + 1):
-                sid = f"{c['sample_id']}n{j}" if "#" in c["sample_id"] else f"{c['sample_id']}#n{j}"
-                seed = noise_seed(self.cfg.seed, sid)
-                prompt = None
-                if self.cfg.write_prompt:
-                    try:
-                        assert self.store is not None
-                        prompt = noisy_prompt(
-                            self.corpus, c, self.cfg.noise, seed, self.prompt_cfg, self.store
-                        )
-                    except PipelineError as exc:
-                        counts.skipped.append({"sample_id": sid, "reason": "noise_error", "detail": str(exc)})
-                        continue
-                out.append(
-                    {**c, "sample_id": sid, "noise": self.noise_text, "noise_seed": seed, "prompt": prompt}
-                )
-                counts.noisy += 1
-        return out
-
-
-class _RowProblem(Exception):
-    def __init__(self, reason: str, detail: str) -> None:
-        super().__init__(detail)
-        self.reason = reason
-
-
 @dataclass(frozen=True)
 class ShardTask:
     """One samples shard to augment: everything a worker process needs (picklable)."""
@@ -352,9 +202,9 @@ def augment_shard(task: ShardTask, tick: Any) -> dict[str, Any]:
     """Write one output samples shard and its completion record (the unit of work of every executor)."""
     resolutions = task.prompt_cfg.resolutions()
     store = FrameStore(task.frames, resolutions, max_shards=2) if task.frames else None
-    deriver = _Deriver(task.cfg, task.prompt_cfg, task.corpus, store, task.variants, task.source)
+    deriver = Deriver(task.cfg, task.prompt_cfg, task.corpus, store, task.variants, task.source)
     shard, out, chash, augment = task.shard, task.out, task.job_hash, task.augment
-    counts = _ShardCounts()
+    counts = ShardCounts()
     timed = TIMED_INSTRUCTION.name in open_shard(shard.path).schema_arrow.names  # an RxR-CE corpus
     schema = with_timed_instruction(AUGMENTED_SAMPLES_SCHEMA) if timed else AUGMENTED_SAMPLES_SCHEMA
     columns = SAMPLES_SCHEMA.names + ([TIMED_INSTRUCTION.name] if timed else [])
@@ -492,7 +342,7 @@ class AugmentStage(CorpusStage):
         manifest = self.finished_manifest()
         if manifest is None:
             return None
-        summary = _summary(self.out, manifest, 0, len(plan), "up to date")
+        summary = augment_summary(self.out, manifest, 0, len(plan), "up to date")
         # this run asked nothing; the manifest keeps the counts of the run that wrote the output
         summary["paraphrase"] = {**summary["paraphrase"], "calls": 0, "cache_hits": 0, "errors": {}}
         return summary
@@ -537,7 +387,7 @@ class AugmentStage(CorpusStage):
         units = list(self.samples) + list(self.frames)
         records = unit_records(self.out, [s.shard_id for s in units], self.job_hash, STAGE)
         manifest = manifest_core(self, records, output_spec(self.corpus, cfg, self.prompt_cfg))
-        manifest.update(_rows(cfg, units, records, self.corpus.manifest))
+        manifest.update(manifest_rows(cfg, units, records, self.corpus.manifest))
         manifest["paraphrase"] = {
             "backend": pcfg.backend,
             "model": pcfg.model if pcfg.enabled else "",
@@ -545,12 +395,14 @@ class AugmentStage(CorpusStage):
             **self.paraphrase_summary,
         }
         frame_splits = sorted({f.split for f in self.frames})
-        card = partial(_card, out=self.out, sample_splits=self.written_splits, frame_splits=frame_splits)
+        card = partial(
+            augment_card, out=self.out, sample_splits=self.written_splits, frame_splits=frame_splits
+        )
         manifest = publish(
             self.out, public(manifest, self.out, self.roots), partial(card, corpus=self.corpus)
         )
         status = "augmented" if not reused else f"resumed ({reused} shards reused)"
-        return _summary(self.out, manifest, written, reused, status)
+        return augment_summary(self.out, manifest, written, reused, status)
 
 
 def run(
@@ -580,128 +432,3 @@ def _load(path: Path) -> dict[str, Any]:
         return json.loads(path.read_text(encoding="utf-8"))
     except (OSError, json.JSONDecodeError):
         return {}
-
-
-def _rows(
-    cfg: AugmentConfig,
-    units: Sequence[InputShard],
-    records: Sequence[dict[str, Any]],
-    in_manifest: dict[str, Any] | None,
-) -> dict[str, Any]:
-    """What augment's manifest adds to the core: the input it read, rows by split and kind, skips."""
-    rows: dict[str, Counter] = {}
-    skipped: list[dict[str, str]] = []
-    for s, rec in zip(units, records, strict=True):
-        if s.kind == "samples":
-            rows.setdefault(s.split, Counter()).update(rec["rows"])
-            skipped += rec["skipped"]
-    totals: Counter = Counter()
-    for c in rows.values():
-        totals.update(c)
-    rule = "noise_copies x (originals + paraphrased)" if cfg.noise_variants else "noise_copies x originals"
-    return {
-        "input": {
-            "dir": portable_name(cfg.input, Path(cfg.out)),  # relative to this output dir
-            "stage": (in_manifest or {}).get("stage"),
-            "config_hash": (in_manifest or {}).get("config_hash"),
-        },
-        "rows": {split: dict(c) for split, c in sorted(rows.items())},
-        "counts": {**dict(totals), "skipped": len(skipped), "skipped_by_reason": _reasons(skipped)},
-        "row_formula": f"total = originals + paraphrased + noisy; noisy = {rule}",
-        "noise": {"copies": cfg.noise_copies, "variants": cfg.noise_variants, **to_dict(cfg.noise)},
-        "skipped": skipped,
-    }
-
-
-def _reasons(skipped: list[dict[str, str]]) -> dict[str, int]:
-    return dict(sorted(Counter(s["reason"] for s in skipped).items()))
-
-
-def _card(
-    manifest: dict[str, Any], *, out: Path, sample_splits: list[str], frame_splits: list[str], corpus: Corpus
-) -> str:
-    """The augmented corpus's card: the input's metadata and sources, what augment added, loading."""
-    c, p = manifest["counts"], manifest["paraphrase"]
-    schemas = shard_schemas(out, manifest["shards"])
-    dataset = str(((corpus.manifest or {}).get("config") or {}).get("dataset") or "")
-    spec = "The input recorded no observation spec."
-    if corpus.spec is not None:
-        spec = spec_markdown(corpus.spec)
-    body = f"""
-SOL-Nav structured observation language corpus augmented by `solnav-pipeline` {manifest["package_version"]}
-(`pipeline run augment`, config hash `{manifest["config_hash"][:16]}`) from the corpus
-`{manifest["input"]["dir"]}` (config hash `{(manifest["input"]["config_hash"] or "?")[:16]}`).
-
-- `samples`: the input's rows plus paraphrased rows (`instruction_source` names the model) and noisy
-  copies (`noise` holds the noise config as JSON, `noise_seed` its seed; `source_sample_id` links every
-  row to the sample it was derived from).
-- `frames`: the input's frames, unchanged.
-
-Rows: {c.get("originals", 0)} originals, {c.get("paraphrased", 0)} paraphrased, {c.get("noisy", 0)} noisy,
-{c.get("total", 0)} in all ({manifest["row_formula"]}). Paraphrase backend `{p["backend"]}`:
-{p.get("accepted", 0)} variants kept, {p.get("rejected_total", 0)} rejected,
-{p.get("instructions_failed", 0)} instructions failed (kept as original).
-
-## Observation spec
-
-{spec}
-
-{sources_section(*_citation(dataset))}
-
-{usage_section(list(schemas), sample_splits[0])}
-
-{schema_section(schemas)}
-"""
-    meta = {
-        **CARD_LICENSE,
-        "task_categories": ["robotics", "text-classification"],
-        "language": languages(out),
-        "size_categories": [size_category(int(c.get("total", 0)))],
-        "pretty_name": f"SOL-Nav augmented {dataset.upper() + '-CE ' if dataset else ''}corpus",
-        "tags": ["vision-and-language-navigation", "matterport3d", "solnav", "data-augmentation"],
-    }
-    return dataset_card(
-        f"SOL-Nav augmented corpus ({', '.join(sample_splits)})",
-        {"samples": sample_splits, **({"frames": frame_splits} if frame_splits else {})},
-        body,
-        manifest["shards"],
-        meta,
-        schemas,
-    )
-
-
-def _citation(dataset: str) -> tuple[str, str]:
-    """The card's source line for the input's format (another tool's corpus: its own name)."""
-    return get_source(dataset).citation if dataset in source_names() else (dataset, "")
-
-
-def _summary(out: Path, manifest: dict[str, Any], written: int, reused: int, status: str) -> dict[str, Any]:
-    c, p = manifest["counts"], manifest["paraphrase"]
-    return {
-        "out": str(out),
-        "status": status,
-        "rows": manifest["rows"],
-        "originals": c.get("originals", 0),
-        "paraphrased": c.get("paraphrased", 0),
-        "noisy": c.get("noisy", 0),
-        "total": c.get("total", 0),
-        "skipped": c["skipped"],
-        "paraphrase": {
-            k: p.get(k)
-            for k in (
-                "backend",
-                "model",
-                "instructions",
-                "instructions_paraphrased",
-                "instructions_failed",
-                "calls",
-                "cache_hits",
-                "accepted",
-                "rejected",
-                "errors",
-            )
-        },
-        "shards_written": written,
-        "shards_reused": reused,
-        "manifest": str(out / MANIFEST),
-    }

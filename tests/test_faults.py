@@ -276,8 +276,9 @@ def _edit_instruction(shard: Path) -> None:
 
 
 def test_train_is_never_already_trained_on_an_edited_shard(demo_convert: Path, tmp_path: Path) -> None:
-    from solnav.train.run import TrainConfig, _finished, data_fingerprints, model_fingerprints
-    from solnav.train.run import train_identity as config_hash
+    from solnav.train.identity import data_fingerprints, finished_run, model_fingerprints
+    from solnav.train.identity import train_identity as config_hash
+    from solnav.train.run import TrainConfig
 
     corpus = tmp_path / "corpus"
     shutil.copytree(demo_convert, corpus)
@@ -292,16 +293,16 @@ def test_train_is_never_already_trained_on_an_edited_shard(demo_convert: Path, t
     }
     (tmp_path / "train" / "train_config.json").write_text(json.dumps(record))
     (tmp_path / "train" / "metrics.json").write_text(json.dumps({"summary": {"steps": 1}}))
-    assert _finished(cfg, chash)["skipped"] == "already trained with this config"
+    assert finished_run(cfg, chash)["skipped"] == "already trained with this config"
     other = TrainConfig(data=[corpus], out=tmp_path / "train", batch_size=4)
     with pytest.raises(PipelineError, match="holds a train run with config hash"):
-        _finished(other, config_hash(other))
+        finished_run(other, config_hash(other))
     shard = sorted((corpus / "samples").glob("train-*.parquet"))[0]
     _edit_instruction(shard)  # manifest.json unchanged
     with pytest.raises(PipelineError, match=rf"input data0/samples/{shard.name} changed"):
-        _finished(cfg, chash)
+        finished_run(cfg, chash)
     (tmp_path / "train" / "metrics.json").unlink()  # a run that stopped before its first checkpoint
-    assert _finished(other, config_hash(other)) is None  # is trained again, not refused
+    assert finished_run(other, config_hash(other)) is None  # is trained again, not refused
 
 
 def test_eval_identity_covers_the_whole_checkpoint_and_the_offline_corpus(

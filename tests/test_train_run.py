@@ -207,7 +207,7 @@ def test_cli_runs_train_with_set_overrides(tmp_path, bert, corpus):
 
 def test_head_learning_rate_puts_the_heads_in_their_own_group(tmp_path, bert, corpus):
     from solnav.train.model import build_policy
-    from solnav.train.run import head_lr_optimizer
+    from solnav.train.trainer import head_lr_optimizer
 
     model = build_policy(str(bert), pooling="mean", head="mlp")
     same = TrainConfig(data=[corpus], out=tmp_path / "a", model=str(bert), **FAST)

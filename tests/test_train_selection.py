@@ -12,8 +12,9 @@ import pytest
 from solnav.pipeline.config import load_stage_config
 from solnav.pipeline.corpus import Corpus
 from solnav.pipeline.errors import PipelineError
+from solnav.train.config import SelectionSettings, TrainConfig
 from solnav.train.data import held_out_keys, load_samples
-from solnav.train.run import SelectionSettings, TrainConfig, _selection, run
+from solnav.train.run import _selection, run
 
 from train_support import tiny_bert, write_corpus
 

@@ -13,35 +13,32 @@ checkpoints under ``checkpoints/``. A finished output dir is not retrained; a di
 
 from __future__ import annotations
 
-import inspect
 import json
 import logging
 import os
 import time
 from collections.abc import Iterator, Sequence
 from contextlib import ExitStack, contextmanager, nullcontext
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any
 
 import numpy as np
 
 from solnav.pipeline.config import from_dict, to_dict
-from solnav.pipeline.corpus import MANIFEST, Corpus
+from solnav.pipeline.corpus import Corpus
 from solnav.pipeline.errors import PipelineError, SetupError, naming
-from solnav.pipeline.hashing import digest_of, fingerprints, local_files
-from solnav.pipeline.jsonio import read_json
+from solnav.pipeline.hashing import digest_of
 from solnav.pipeline.lock import out_dir_lock
 from solnav.pipeline.logs import LOGGER, stage_log
 from solnav.pipeline.obs.actions import ACTION_NAMES
 from solnav.pipeline.obs.noise import NoiseConfig
-from solnav.pipeline.obs.prompt import PROMPT_PARTS, PromptConfig, prompt_parts
+from solnav.pipeline.obs.prompt import PromptConfig, prompt_parts
 from solnav.pipeline.outdir import check_out_dir
-from solnav.pipeline.portable import portable_name, public
+from solnav.pipeline.portable import public
 from solnav.pipeline.report import heading, make_console
-from solnav.pipeline.shards import shard_files, write_json_atomic, write_text_atomic
+from solnav.pipeline.shards import write_json_atomic, write_text_atomic
 from solnav.pipeline.spec import SPEC_FILE
-from solnav.pipeline.stage import check_claim, identity_hash
 from solnav.train.card import (
     base_model_record,
     checkpoint_spec,
@@ -49,205 +46,15 @@ from solnav.train.card import (
     model_card,
     point_adapter_at_base,
 )
-
-CONFIG_FILE = "train_config.json"
-
-
-@dataclass
-class LoraSettings:
-    """LoRA on the attention projections (q / k / v / o unless ``target_modules`` names others)."""
-
-    r: int = 16
-    alpha: int = 32
-    dropout: float = 0.05
-    target_modules: list[str] = field(default_factory=list)
-    layers: list[int] = field(default_factory=list)
-    """Encoder layer indices that get LoRA (empty: all); negative counts from the top (-1: last)."""
-
-
-@dataclass
-class SelectionSettings:
-    """Where the best checkpoint is chosen. Selecting on a split that is also reported makes its numbers
-    optimistic, so the shipped real-data manifests hold out part of ``val_seen`` for it."""
-
-    split: str = ""
-    """The split whose samples pick the best checkpoint ("": the first of ``eval_splits``)."""
-    holdout: float = 0.0
-    """Episodes (trajectories) of ``split`` held out for selection: a fraction in (0, 1) or a count >= 1;
-    they are left out of that split's reported metrics, and out of training when ``split`` is
-    ``train_split``. 0: select on the whole split (warned when it is reported or trained on)."""
-
-    def __post_init__(self) -> None:
-        if self.holdout < 0:
-            raise PipelineError(f"train.selection.holdout: expected >= 0, got {self.holdout}")
-
-
-@dataclass
-class TrainConfig:
-    """The ``[train]`` table. Defaults are the paper's real config (Qwen3-Embedding-0.6B on GPUs)."""
-
-    data: list[Path] = field(default_factory=lambda: [Path("out/demo/convert")])
-    """Convert / augment output dirs (each with samples/ and, for rendering, frames/)."""
-    out: Path = Path("out/train")
-    train_split: str = "train"
-    eval_splits: list[str] = field(default_factory=lambda: ["val_unseen"])
-    """Validation splits, all reported in metrics.json (without ``selection``'s held-out episodes)."""
-    selection: SelectionSettings = field(default_factory=SelectionSettings)
-    model: str = "Qwen/Qwen3-Embedding-0.6B"
-    """Hub id, local dir, or ``package:<module>`` (a package that ships a model dir)."""
-    model_hub_id: str = ""
-    """The base model's hub id, recorded in the checkpoint (``adapter_config.json``, model card) when
-    ``model`` is a local dir or a package; known packages are filled in (``train.card.PACKAGE_HUB_IDS``)."""
-    pooling: Literal["last_token", "mean", "cls"] = "last_token"
-    head: Literal["linear", "mlp"] = "linear"
-    head_hidden: int = 0
-    """Hidden width of the ``mlp`` head (0: the encoder's hidden size)."""
-    head_dropout: float = 0.1
-    max_length: int = 4096
-    """Token budget per prompt (capped by the encoder's position table)."""
-    lora: LoraSettings = field(default_factory=LoraSettings)
-    prompt: PromptConfig | None = None
-    """None: train on the stored prompts. A table: use stored prompts if they were rendered with exactly
-    this config, else render from the frames shards."""
-    noise: dict[str, Any] = field(default_factory=dict)
-    """Training-time observation noise (``NoiseConfig`` fields); non-empty implies rendering."""
-    fresh_noise: bool = False
-    """Draw new noise every epoch (else one fixed draw per sample)."""
-    noise_seed: int = 0
-    part_dropout: dict[str, float] = field(default_factory=dict)
-    """Per prompt part (``prev_actions``, ``instruction``, ``grids.short``, ...: the names of
-    ``pipeline.obs.prompt.PROMPT_PARTS``), the probability that a training prompt shows it blanked
-    (previous actions ``none``, no instruction, grids masked), drawn per sample and epoch from
-    ``noise_seed``: the model cannot lean on that part alone. Validation prompts are intact."""
-    aux_previous: int = 0
-    """Auxiliary heads that predict the last ``aux_previous`` actions taken before the current step
-    (training only): the frames show them, so they teach the encoder to read the change between grids."""
-    aux_weight: float = 0.5
-    """Weight of the auxiliary loss beside the chunk loss."""
-    encoder_layers: int = 0
-    """Keep only the first N layers of the pretrained encoder (0: all): faster steps on a CPU budget."""
-    class_weights: Literal["balanced", "none"] = "balanced"
-    class_weight_labels: Literal["step0", "all"] = "step0"
-    """Labels the balanced weights count: ``step0`` (the next action; the authors' code) or ``all`` four
-    chunk steps (the stop padding of the last steps then inflates the stop count)."""
-    class_weight_clamp: list[float] = field(default_factory=lambda: [0.1, 10.0])
-    """[min, max] for the balanced weights (the authors' [0.1, 10]); [] for no clamp."""
-    learning_rate: float = 2e-4
-    head_learning_rate: float = 0.0
-    """Learning rate of the heads (0: ``learning_rate``); fresh heads can take a larger step than LoRA."""
-    weight_decay: float = 0.0
-    lr_scheduler: str = "linear"
-    warmup_steps: int = 0
-    epochs: float = 10.0
-    max_steps: int = -1
-    batch_size: int = 8
-    eval_batch_size: int = 16
-    grad_accum: int = 1
-    eval_steps: int = 500
-    logging_steps: int = 10
-    save_total_limit: int = 2
-    precision: Literal["auto", "bf16", "fp16", "fp32"] = "auto"
-    """auto: bf16 on a GPU that supports it, else fp16 on GPU, fp32 on CPU."""
-    gradient_checkpointing: bool = False
-    seed: int = 0
-    num_workers: int = 0
-    max_train_samples: int = 0
-    """Train on N samples drawn with ``seed`` (0: all); for quick runs."""
-    max_eval_samples: int = 0
-    """Score each validation split on N of its samples drawn with ``seed`` (0: all), during training and
-    for metrics.json; the count is recorded there."""
-    length_stats_samples: int = 2000
-    """Samples per split measured for the length report before training (0: all)."""
-    reads_samples: int = 400
-    """Seeded samples per validation split for the reading report in metrics.json and the model card
-    (the step-0 accuracy with each prompt part taken from another sample; 0: not measured)."""
-
-    def __post_init__(self) -> None:
-        if not self.model.strip():  # "" would resolve to the current directory as a local model
-            raise PipelineError("train.model: expected a hub id or a local path, got an empty string")
-        for name in (
-            "batch_size",
-            "eval_batch_size",
-            "grad_accum",
-            "eval_steps",
-            "logging_steps",
-            "max_length",
-        ):
-            if getattr(self, name) < 1:
-                raise PipelineError(f"train.{name}: expected an integer >= 1, got {getattr(self, name)}")
-        if not self.eval_splits:
-            raise PipelineError("train.eval_splits: at least one validation split is needed")
-        if self.class_weight_clamp and (
-            len(self.class_weight_clamp) != 2
-            or not 0 < self.class_weight_clamp[0] <= self.class_weight_clamp[1]
-        ):
-            raise PipelineError(
-                f"train.class_weight_clamp: expected [] or [min, max], got {self.class_weight_clamp}"
-            )
-        if not self.data:
-            raise PipelineError("train.data: no input directory")
-        if self.head_learning_rate < 0:
-            raise PipelineError(f"train.head_learning_rate: expected >= 0, got {self.head_learning_rate}")
-        for part, rate in self.part_dropout.items():
-            if part not in PROMPT_PARTS:
-                raise PipelineError(
-                    f"train.part_dropout: {part!r} is not a prompt part ({', '.join(PROMPT_PARTS)})"
-                )
-            if isinstance(rate, bool) or not isinstance(rate, int | float) or not 0 <= rate <= 1:
-                raise PipelineError(f"train.part_dropout.{part}: expected a probability, got {rate!r}")
-        for name in ("aux_previous", "encoder_layers"):
-            if getattr(self, name) < 0:
-                raise PipelineError(f"train.{name}: expected an integer >= 0, got {getattr(self, name)}")
-
-
-def precision_flags(precision: str) -> dict[str, bool]:
-    """The ``bf16`` / ``fp16`` (and, for bf16 on a CPU, ``use_cpu``) flags of TrainingArguments for
-    ``train.precision``. bf16 runs on a CPU where torch computes in it (autocast); fp16 needs a GPU."""
-    import torch
-    from transformers.utils import is_torch_bf16_available_on_device
-
-    cuda = torch.cuda.is_available()
-    if precision == "auto":
-        precision = ("bf16" if torch.cuda.is_bf16_supported() else "fp16") if cuda else "fp32"
-    if precision == "fp16" and not cuda:
-        raise PipelineError("train.precision: 'fp16' needs a GPU; none is visible (use 'bf16' or 'fp32')")
-    if precision == "bf16" and not cuda and not is_torch_bf16_available_on_device("cpu"):
-        raise PipelineError("train.precision: 'bf16': no GPU is visible and torch has no bf16 on this CPU")
-    cpu_bf16 = {"use_cpu": True} if precision == "bf16" and not cuda else {}  # transformers asks for it
-    return {"bf16": precision == "bf16", "fp16": precision == "fp16", **cpu_bf16}
-
-
-def training_arguments(**kwargs: Any) -> Any:
-    """``TrainingArguments`` under the names the installed transformers uses: 4.x spells two of them
-    ``evaluation_strategy`` / ``gradient_checkpointing``, 5.x ``eval_strategy`` /
-    ``activation_checkpointing``."""
-    from transformers import TrainingArguments
-
-    params = inspect.signature(TrainingArguments.__init__).parameters
-    renames = {"eval_strategy": "evaluation_strategy", "activation_checkpointing": "gradient_checkpointing"}
-    for new, old in renames.items():
-        if new in kwargs and new not in params and old in params:
-            kwargs[old] = kwargs.pop(new)
-    return TrainingArguments(**kwargs)
-
-
-def head_lr_optimizer(model: Any, cfg: TrainConfig) -> Any:
-    """AdamW with the heads in their own group at ``head_learning_rate``; None (Trainer's own optimizer)
-    when that is unset. Trainer still builds the scheduler, which scales both groups alike."""
-    if not cfg.head_learning_rate:
-        return None
-    import torch
-
-    trainable = [(n, p) for n, p in model.named_parameters() if p.requires_grad]
-    heads = [p for n, p in trainable if ".heads." in n or n.startswith("heads.")]
-    rest = [p for n, p in trainable if not (".heads." in n or n.startswith("heads."))]
-    if not heads:
-        raise PipelineError("train.head_learning_rate: the model has no trainable head parameters")
-    groups = [
-        {"params": rest, "lr": cfg.learning_rate},
-        {"params": heads, "lr": cfg.head_learning_rate},
-    ]
-    return torch.optim.AdamW(groups, lr=cfg.learning_rate, weight_decay=cfg.weight_decay)
+from solnav.train.config import CONFIG_FILE, TrainConfig
+from solnav.train.identity import (
+    data_fingerprints,
+    finished_run,
+    model_fingerprints,
+    train_identity,
+    train_inputs,
+)
+from solnav.train.trainer import build_trainer, eval_subset, precision_flags, trainer_arguments
 
 
 def training_prompt(cfg: TrainConfig, corpora: Sequence[Corpus]) -> PromptConfig:
@@ -282,56 +89,6 @@ def needs_frames(
 def _console(progress: bool) -> Any:
 
     return make_console(quiet=not progress)
-
-
-def _finished(cfg: TrainConfig, chash: str) -> dict[str, Any] | None:
-    """A finished run's summary, else None (train, resuming from the last checkpoint). The claim is
-    ``train_config.json`` under the one claim rule of every stage (``pipeline.stage.check_claim``):
-    an out dir bound to another config or other data is refused once it holds results (a checkpoint,
-    metrics); a claim without any (a run that stopped before its first checkpoint) is trained again."""
-    out = Path(cfg.out)
-    started = (out / "metrics.json").is_file() or any((out / "checkpoints").glob("checkpoint-*"))
-    inputs = train_inputs(cfg)
-    rerun = check_claim(out, "train", chash, digest_of(inputs), inputs, results=started, claim=CONFIG_FILE)
-    if not rerun or not (out / "metrics.json").is_file():
-        return None
-    summary = read_json(out / "metrics.json").get("summary")
-    if not isinstance(summary, dict):
-        return None  # an unfinished or damaged record: train (resuming from the last checkpoint)
-    return {**summary, "out": str(out), "skipped": "already trained with this config"}
-
-
-def train_identity(cfg: TrainConfig) -> str:
-    """The job identity of a training run: its config without ``out`` (the rule of every stage); the
-    data and base model are identified by content beside it (:func:`train_inputs`)."""
-    return identity_hash(to_dict(cfg))
-
-
-def train_inputs(cfg: TrainConfig) -> dict[str, str]:
-    """Every file training reads, by content, under portable names: the corpora and a local base model."""
-    return {**data_fingerprints(cfg.data, Path(cfg.out)), **model_fingerprints(cfg.model, Path(cfg.out))}
-
-
-def data_fingerprints(data: Sequence[Path], out: Path) -> dict[str, str]:
-    """sha256 of every file training reads from each corpus, by content (cached by path, size and
-    mtime): its ``manifest.json`` and every samples and frames shard, so an edited shard is never
-    "already trained"; keyed ``data<i>/<file>`` (``train.data[i]``), so ``train_config.json`` names no
-    local path."""
-    files: list[Path] = []
-    for d in map(Path, data):
-        files += [d / MANIFEST] if (d / MANIFEST).is_file() else []
-        files += shard_files(d, "samples") + shard_files(d, "frames")
-    roots = {f"data{i}": Path(d) for i, d in enumerate(data)}
-    return {portable_name(p, out, roots): h for p, h in fingerprints(files).items()}
-
-
-def model_fingerprints(model: str, out: Path) -> dict[str, str]:
-    """sha256 of every file of a local base model, keyed ``model/<file>``: weights changed in place are
-    never "already trained"; a hub id has none (the hub's revision names it)."""
-    from solnav.train.model import resolve_model_source
-
-    root = Path(resolve_model_source(model))
-    return {portable_name(p, out, {"model": root}): h for p, h in fingerprints(local_files(root)).items()}
 
 
 def _preflight(cfg: TrainConfig) -> None:
@@ -507,46 +264,6 @@ def _selection(
     return train_ds, selection_ds, record
 
 
-def _arguments(cfg: TrainConfig, train_samples: int, progress: bool, precision: dict[str, bool]) -> Any:
-    """TrainingArguments: evaluate and checkpoint every ``eval_steps``, keep the best by step-0 accuracy."""
-    import torch
-
-    steps_per_epoch = -(-train_samples // (cfg.batch_size * cfg.grad_accum))
-    total_steps = cfg.max_steps if cfg.max_steps > 0 else int(np.ceil(steps_per_epoch * cfg.epochs))
-    eval_steps = max(1, min(cfg.eval_steps, total_steps))
-    return training_arguments(
-        output_dir=str(Path(cfg.out) / "checkpoints"),
-        per_device_train_batch_size=cfg.batch_size,
-        per_device_eval_batch_size=cfg.eval_batch_size,
-        gradient_accumulation_steps=cfg.grad_accum,
-        learning_rate=cfg.learning_rate,
-        weight_decay=cfg.weight_decay,
-        lr_scheduler_type=cfg.lr_scheduler,
-        warmup_steps=cfg.warmup_steps,
-        num_train_epochs=cfg.epochs,
-        max_steps=cfg.max_steps,
-        eval_strategy="steps",
-        eval_steps=eval_steps,
-        save_strategy="steps",
-        save_steps=eval_steps,
-        save_total_limit=cfg.save_total_limit,
-        load_best_model_at_end=True,
-        metric_for_best_model="step0_accuracy",
-        greater_is_better=True,
-        logging_steps=cfg.logging_steps,
-        activation_checkpointing=cfg.gradient_checkpointing,
-        seed=cfg.seed,
-        data_seed=cfg.seed,
-        dataloader_num_workers=cfg.num_workers,
-        dataloader_pin_memory=torch.cuda.is_available(),
-        label_names=["labels"],
-        remove_unused_columns=False,
-        report_to="none",
-        disable_tqdm=not progress,
-        **precision,
-    )
-
-
 def _resolved(cfg: TrainConfig, chash: str, prep: _Prepared, spec: Any) -> dict[str, Any]:
     """``train_config.json``: what the checkpoint needs to be loaded and understood elsewhere."""
     from solnav.train.metrics import majority_classes
@@ -575,66 +292,6 @@ def _resolved(cfg: TrainConfig, chash: str, prep: _Prepared, spec: Any) -> dict[
     }
 
 
-def _subset(cfg: TrainConfig, ds: Any) -> Any:
-    """``max_eval_samples`` of a validation set, drawn with the run's seed (the same draw every time)."""
-    import torch
-
-    if not cfg.max_eval_samples or cfg.max_eval_samples >= len(ds):
-        return ds
-    idx = np.sort(np.random.default_rng(cfg.seed).choice(len(ds), cfg.max_eval_samples, replace=False))
-    return torch.utils.data.Subset(ds, idx.tolist())
-
-
-def _trainer(cfg: TrainConfig, prep: _Prepared, args: Any, progress: bool, callbacks: list[Any]) -> Any:
-    """The policy (LoRA + heads) and HF Trainer, validating on the selection samples."""
-    from transformers import Trainer, TrainerCallback
-
-    from solnav.train.data import ChunkCollator
-    from solnav.train.metrics import trainer_metrics
-    from solnav.train.model import build_policy
-
-    model = build_policy(
-        prep.source,
-        pooling=cfg.pooling,
-        head=cfg.head,
-        head_hidden=cfg.head_hidden,
-        head_dropout=cfg.head_dropout,
-        lora_r=cfg.lora.r,
-        lora_alpha=cfg.lora.alpha,
-        lora_dropout=cfg.lora.dropout,
-        target_modules=cfg.lora.target_modules,
-        lora_layers=cfg.lora.layers,
-        seed=cfg.seed,
-        encoder_layers=cfg.encoder_layers,
-        aux_steps=cfg.aux_previous,
-        aux_weight=cfg.aux_weight,
-    )
-    model.set_class_weights(prep.weights)
-    train_set = prep.train_set
-
-    class EpochCallback(TrainerCallback):
-        """Fresh noise per epoch: tell the dataset which epoch starts."""
-
-        def on_epoch_begin(self, args: Any, state: Any, control: Any, **kwargs: Any) -> None:
-            train_set.set_epoch(int(state.epoch or 0))
-
-    trainer = Trainer(
-        model=model,
-        args=args,
-        optimizers=(head_lr_optimizer(model, cfg), None),
-        data_collator=ChunkCollator(prep.tokenizer),
-        train_dataset=train_set,
-        eval_dataset=_subset(cfg, prep.selection_set),
-        compute_metrics=trainer_metrics,
-        callbacks=[EpochCallback(), *callbacks],
-    )
-    if not progress:
-        from transformers.trainer_callback import PrinterCallback
-
-        trainer.remove_callback(PrinterCallback)  # it prints log dicts to stdout, which --json owns
-    return trainer
-
-
 def run(
     cfg: TrainConfig, *, progress: bool = True, callbacks: list[Any] | None = None, wait: bool = False
 ) -> dict[str, Any]:
@@ -647,7 +304,7 @@ def run(
         check_out_dir(Path(cfg.out), "train", claim=CONFIG_FILE)
     _preflight(cfg)
     with _locked(Path(cfg.out), wait, main):
-        done = _finished(cfg, chash)
+        done = finished_run(cfg, chash)
         if done is not None:
             return done
         with stage_log(Path(cfg.out), "train") if main else nullcontext() as log:
@@ -699,7 +356,7 @@ def _train(cfg: TrainConfig, chash: str, progress: bool, callbacks: list[Any]) -
     prep = _prepare(cfg, console)
     for warning in prep.selection["warnings"]:
         logging.getLogger(f"{LOGGER}.train").warning("%s", warning)
-    args = _arguments(cfg, len(prep.train_set), progress, precision)
+    args = trainer_arguments(cfg, len(prep.train_set), progress, precision)
     spec = checkpoint_spec(prep.corpora, prep.prompt, prep.noise)
     resolved = public(_resolved(cfg, chash, prep, spec), out)  # published: no absolute path
     if args.should_save:  # the main process of a multi-GPU run; the claim before Trainer's first file
@@ -711,7 +368,7 @@ def _train(cfg: TrainConfig, chash: str, progress: bool, callbacks: list[Any]) -
         write_json_atomic(out / "lengths.json", prep.lengths)
         with _writing(out / "tokenizer"):
             prep.tokenizer.save_pretrained(str(out / "tokenizer"))
-    trainer = _trainer(cfg, prep, args, progress, callbacks)
+    trainer = build_trainer(cfg, prep, args, progress, callbacks)
     last = get_last_checkpoint(str(out / "checkpoints")) if (out / "checkpoints").is_dir() else None
     if last:
         console.print(f"resuming from {last}")
@@ -741,7 +398,7 @@ def _score(
     out, labels = Path(cfg.out), prep.train_set.chunks
 
     def scored(ds: Any) -> dict[str, Any]:
-        pred = trainer.predict(_subset(cfg, ds))
+        pred = trainer.predict(eval_subset(cfg, ds))
         logits = pred.predictions[0] if isinstance(pred.predictions, tuple) else pred.predictions
         pred_chunks = np.asarray(logits).argmax(-1)
         gt = np.asarray(pred.label_ids)[:, : pred_chunks.shape[1]]  # without the auxiliary targets
