@@ -71,7 +71,7 @@ def main() -> int:
     ap.add_argument("--work", type=Path, default=None)
     args = ap.parse_args()
     work = args.work or Path(tempfile.mkdtemp(prefix="solnav-faults-"))
-    from solnav.pipeline.sim.demo import generate
+    from solnav.pipeline.demo.generate import generate
 
     demo = work / "demo"
     generate(demo, scenes=3, episodes_per_scene=4, seed=args.seed, fmt="r2r", progress=False)

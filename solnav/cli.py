@@ -327,7 +327,7 @@ def demo(
     as_json: bool = typer.Option(False, "--json"),
 ) -> None:
     """Write synthetic MP3D-format houses and R2R-CE (or RxR-CE) format episodes."""
-    from solnav.pipeline.sim.demo import generate
+    from solnav.pipeline.demo.generate import generate
 
     _emit(
         _guard(

@@ -6,7 +6,9 @@ import importlib
 import os
 import platform
 import sys
+import tempfile
 from importlib.metadata import PackageNotFoundError, version
+from pathlib import Path
 from typing import Any
 
 from solnav.pipeline import __version__
@@ -52,9 +54,12 @@ def _habitat() -> dict[str, Any]:
     status = _backend("habitat_sim")
     if status != "ok":
         return {"status": status}
+    from solnav.pipeline.demo.generate import generate
     from solnav.pipeline.sim.habitat import probe
 
-    return {"status": "ok", **probe()}
+    with tempfile.TemporaryDirectory(prefix="solnav-probe-") as tmp:
+        generate(Path(tmp), scenes=1, episodes_per_scene=1, seed=0, fmt="r2r", progress=False)
+        return {"status": "ok", **probe(next(Path(tmp).rglob("*.glb")))}
 
 
 def report() -> dict[str, Any]:

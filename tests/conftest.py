@@ -13,7 +13,7 @@ DEMO_MANIFEST = REPO / "manifests" / "demo.toml"
 @pytest.fixture(scope="session")
 def demo_root(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A small demo (R2R-CE format) written by ``pipeline demo``'s generator."""
-    from solnav.pipeline.sim.demo import generate
+    from solnav.pipeline.demo.generate import generate
 
     root = tmp_path_factory.mktemp("demo")
     generate(root, scenes=3, episodes_per_scene=4, seed=0, fmt="r2r", progress=False)

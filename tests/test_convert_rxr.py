@@ -17,8 +17,8 @@ REPO = Path(__file__).resolve().parents[1]
 def test_rxr_manifest_converts_the_rxr_demo(tmp_path: Path) -> None:
     import duckdb
 
+    from solnav.pipeline.demo.generate import generate
     from solnav.pipeline.episodes import read_split
-    from solnav.pipeline.sim.demo import generate
     from solnav.stages.convert import ConvertConfig, run
 
     root = tmp_path / "demo"

@@ -14,12 +14,13 @@ import pytest
 import trimesh
 from plyfile import PlyData
 
+from solnav.pipeline.demo.generate import generate
+from solnav.pipeline.demo.houses import PALETTE
+from solnav.pipeline.demo.trajectories import replay_deviation
 from solnav.pipeline.obs.actions import habitat_to_solnav
 from solnav.pipeline.obs.semantics import MPCAT40
 from solnav.pipeline.sim.base import PRESETS, Pose, SimConfig, yaw_from_quaternion
-from solnav.pipeline.sim.demo import generate, replay_deviation
 from solnav.pipeline.sim.mesh import MeshSimulator
-from solnav.pipeline.sim.synthetic import PALETTE
 
 SPLITS = ("train", "val_seen", "val_unseen")
 

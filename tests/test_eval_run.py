@@ -275,7 +275,7 @@ def test_offline_prompts_from_frames_equal_the_stored_ones(demo_convert: Path) -
 
 @pytest.mark.slow
 def test_rxr_predictions_in_the_leaderboard_format(tmp_path: Path) -> None:
-    from solnav.pipeline.sim.demo import generate
+    from solnav.pipeline.demo.generate import generate
 
     root = tmp_path / "rxr"
     generate(root, scenes=3, episodes_per_scene=2, seed=1, fmt="rxr", progress=False)

@@ -385,7 +385,7 @@ def test_a_file_size_limit_is_one_line_naming_a_file(tiny_demo_out: tuple[Path, 
 
 @pytest.fixture()
 def tiny_demo_out(tmp_path: Path) -> tuple[Path, Path]:
-    from solnav.pipeline.sim.demo import generate
+    from solnav.pipeline.demo.generate import generate
 
     root = tmp_path / "demo"
     generate(root, scenes=1, episodes_per_scene=3, seed=5, fmt="r2r", progress=False)

@@ -45,7 +45,7 @@ def _error_line(output: str) -> str:
 
 @pytest.fixture()
 def tiny_demo(tmp_path: Path) -> Path:
-    from solnav.pipeline.sim.demo import generate
+    from solnav.pipeline.demo.generate import generate
 
     root = tmp_path / "demo"
     generate(root, scenes=1, episodes_per_scene=2, seed=3, fmt="r2r", progress=False)

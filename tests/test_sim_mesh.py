@@ -10,17 +10,17 @@ import pytest
 import trimesh
 from PIL import Image
 
+from solnav.pipeline.demo.houses import House, Obj, Part
+from solnav.pipeline.demo.scene_files import write_scene
 from solnav.pipeline.errors import PipelineError
 from solnav.pipeline.obs.actions import Action
 from solnav.pipeline.obs.semantics import MPCAT40_INDEX
 from solnav.pipeline.sim import make_simulator
 from solnav.pipeline.sim.base import AgentConfig, CameraConfig, Pose, SimConfig
-from solnav.pipeline.sim.demo import write_scene
 from solnav.pipeline.sim.follow import follow_waypoints
 from solnav.pipeline.sim.mesh import MeshSimulator
 from solnav.pipeline.sim.navmap import NavMap
 from solnav.pipeline.sim.scene_io import world_to_mp3d
-from solnav.pipeline.sim.synthetic import House, Obj, Part
 
 SOFA_RGB = (200, 30, 30)
 

@@ -10,9 +10,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from solnav.pipeline.demo.houses import STOREY
+from solnav.pipeline.demo.mp3d_scale import MeshPart, mp3d_scale_house
 from solnav.pipeline.errors import PipelineError
-from solnav.pipeline.sim.mp3d_scale import MeshPart, mp3d_scale_house
-from solnav.pipeline.sim.synthetic import STOREY
 
 
 @pytest.mark.parametrize("seed", [0, 3])
@@ -38,7 +38,7 @@ def test_mp3d_scale_house_is_matterport_sized(seed: int) -> None:
 
 
 def test_option_is_checked(tmp_path: Path) -> None:
-    from solnav.pipeline.sim.demo import generate
+    from solnav.pipeline.demo.generate import generate
 
     with pytest.raises(PipelineError, match="--mp3d-scale"):
         generate(tmp_path, scenes=2, episodes_per_scene=1, seed=0, fmt="r2r", two_storey=1, mp3d_scale=2)
@@ -46,7 +46,7 @@ def test_option_is_checked(tmp_path: Path) -> None:
 
 @pytest.mark.slow
 def test_generate_writes_a_matterport_scale_house_with_paths_on_its_floors(tmp_path: Path) -> None:
-    from solnav.pipeline.sim.demo import generate
+    from solnav.pipeline.demo.generate import generate
 
     summary = generate(
         tmp_path, scenes=1, episodes_per_scene=4, seed=1, fmt="r2r", progress=False, mp3d_scale=1

@@ -11,11 +11,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from solnav.pipeline.demo.mp3d_scale import build_mp3d_house
 from solnav.pipeline.obs.grids import extract_grids
 from solnav.pipeline.sim.base import Pose, SimConfig, resolve_sim, yaw_from_quaternion
 from solnav.pipeline.sim.culling import MeshBVH, rasterize_culled
 from solnav.pipeline.sim.mesh import MeshSimulator, _Caster
-from solnav.pipeline.sim.mp3d_scale import build_mp3d_house
 from solnav.pipeline.sim.raster import rasterize
 
 

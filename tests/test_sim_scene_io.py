@@ -8,13 +8,13 @@ import numpy as np
 import pytest
 from plyfile import PlyData, PlyElement
 
+from solnav.pipeline.demo.houses import House, Obj, Part
+from solnav.pipeline.demo.scene_files import write_scene
 from solnav.pipeline.errors import PipelineError
 from solnav.pipeline.sim import make_simulator
 from solnav.pipeline.sim.base import SimConfig
-from solnav.pipeline.sim.demo import write_scene
 from solnav.pipeline.sim.mesh import MeshSimulator
 from solnav.pipeline.sim.scene_io import mp3d_to_world, read_house, read_semantic_ply, world_to_mp3d
-from solnav.pipeline.sim.synthetic import House, Obj, Part
 
 
 def _scene(tmp: Path) -> Path:

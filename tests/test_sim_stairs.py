@@ -13,9 +13,11 @@ import numpy as np
 import pytest
 import trimesh
 
+from solnav.pipeline.demo.generate import generate
+from solnav.pipeline.demo.houses import STOREY, House, Obj, Part
+from solnav.pipeline.demo.scene_files import write_scene
 from solnav.pipeline.obs.actions import Action
 from solnav.pipeline.sim.base import AgentConfig, CameraConfig, Pose, SimConfig
-from solnav.pipeline.sim.demo import generate, write_scene
 from solnav.pipeline.sim.mesh import MeshSimulator
 from solnav.pipeline.sim.scene_io import (
     HouseCategory,
@@ -25,7 +27,6 @@ from solnav.pipeline.sim.scene_io import (
     write_house,
     write_semantic_ply,
 )
-from solnav.pipeline.sim.synthetic import STOREY, House, Obj, Part
 
 from conftest import DEMO_MANIFEST, demo_overrides
 

@@ -14,7 +14,7 @@ import json
 import pytest
 
 from solnav.pipeline.config import load_stage_config
-from solnav.pipeline.sim.demo import generate
+from solnav.pipeline.demo.generate import generate
 from solnav.stages.augment import AugmentConfig
 from solnav.stages.augment import run as augment
 from solnav.stages.convert import ConvertConfig

@@ -30,8 +30,6 @@ import os
 import re
 import subprocess
 import sys
-import tempfile
-from functools import lru_cache
 from pathlib import Path
 from typing import Any
 
@@ -317,24 +315,20 @@ class HabitatSimulator:
 PROBE_TIMEOUT = 180.0
 
 
-def _probe_child() -> None:
-    """Render one 64 x 64 frame of a one-room-house demo scene; print the outcome as ``PROBE {json}``."""
+def _probe_child(scene: str) -> None:
+    """Render one 64 x 64 frame of ``scene``; print the outcome as ``PROBE {json}``."""
     import time
 
     from solnav.pipeline.sim.base import CameraConfig
-    from solnav.pipeline.sim.demo import generate
 
     t0 = time.perf_counter()
-    with tempfile.TemporaryDirectory(prefix="solnav-probe-") as tmp:
-        generate(Path(tmp), scenes=1, episodes_per_scene=1, seed=0, fmt="r2r", progress=False)
-        glb = next(Path(tmp).rglob("*.glb"))
-        cam = CameraConfig(64, 64, 90.0, 1.25, 0.0, 10.0)
-        sim = HabitatSimulator(SimConfig(backend="habitat", render="full", camera=cam))
-        sim.open_scene(glb)
-        start = sim._require().pathfinder.snap_point(np.array([0.0, 0.0, 0.0], dtype=np.float32))
-        sim.set_pose(Pose(np.asarray(start, dtype=np.float64), 0.0))
-        o = sim.render()
-        sim.close()
+    cam = CameraConfig(64, 64, 90.0, 1.25, 0.0, 10.0)
+    sim = HabitatSimulator(SimConfig(backend="habitat", render="full", camera=cam))
+    sim.open_scene(Path(scene))
+    start = sim._require().pathfinder.snap_point(np.array([0.0, 0.0, 0.0], dtype=np.float32))
+    sim.set_pose(Pose(np.asarray(start, dtype=np.float64), 0.0))
+    o = sim.render()
+    sim.close()
     ok = bool(np.ptp(o.rgb) > 0 and (o.depth > 0).mean() > 0.9 and len(np.unique(o.semantic)) > 1)
     info = {
         "render": "ok" if ok else "blank frame",
@@ -344,17 +338,16 @@ def _probe_child() -> None:
     print("PROBE " + json.dumps(info), flush=True)
 
 
-@lru_cache(maxsize=1)
-def probe(timeout: float = PROBE_TIMEOUT) -> dict[str, Any]:
-    """habitat-sim's version, the OpenGL renderer it gets and whether a tiny render works. Runs in a
-    child process (a failed GL context aborts the process; the first simulator takes 10-15 s), once
-    per process."""
+def probe(scene: Path, timeout: float = PROBE_TIMEOUT) -> dict[str, Any]:
+    """habitat-sim's version, the OpenGL renderer it gets and whether a tiny render of ``scene`` (a
+    one-room demo house: ``pipeline doctor``) works. Runs in a child process (a failed GL context aborts
+    the process; the first simulator takes 10-15 s)."""
     try:
         hs = import_habitat_sim()
     except PipelineError as exc:
         return {"version": None, "render": f"unavailable: {exc}"}
     info: dict[str, Any] = {"version": getattr(hs, "__version__", "unknown")}
-    code = "from solnav.pipeline.sim.habitat import _probe_child; _probe_child()"
+    code = f"from solnav.pipeline.sim.habitat import _probe_child; _probe_child({str(scene)!r})"
     env = dict(os.environ, MAGNUM_LOG="default", HABITAT_SIM_LOG="quiet")
     try:
         r = subprocess.run(

@@ -346,7 +346,7 @@ def bench_conformance(
     with tempfile.TemporaryDirectory(prefix="solnav-conformance-") as tmp:
         work = Path(tmp)
         if root is None:
-            from solnav.pipeline.sim.demo import generate
+            from solnav.pipeline.demo.generate import generate
 
             root = work / "demo"
             generate(root, scenes=2, episodes_per_scene=4, seed=0, fmt="r2r", progress=False)

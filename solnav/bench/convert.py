@@ -177,7 +177,7 @@ def _prompt_column_bytes(out: Path, options: WriterOptions, tmp: Path) -> int:
 
 def bench_convert(scenes: int = 4, episodes_per_scene: int = 8, reference_frames: int = 60) -> dict[str, Any]:
     """Run the benchmark on a fresh demo in a temporary directory; returns the numbers."""
-    from solnav.pipeline.sim.demo import generate
+    from solnav.pipeline.demo.generate import generate
 
     with tempfile.TemporaryDirectory(prefix="bench-convert-") as d:
         root = Path(d) / "demo"

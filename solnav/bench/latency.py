@@ -63,8 +63,8 @@ def _ms(values: list[float]) -> float | None:
 
 def bench_latency(checkpoint: Path | None, *, steps: int = 60, seed: int = 0) -> dict[str, Any]:
     """Median per-step milliseconds of render / SOP / model; ``checkpoint=None`` times no model."""
+    from solnav.pipeline.demo.generate import generate
     from solnav.pipeline.sim import make_simulator
-    from solnav.pipeline.sim.demo import generate
 
     predictor = None
     prompt_cfg = PromptConfig()

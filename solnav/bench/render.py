@@ -230,7 +230,7 @@ def bench_render(
     the exact frames; with habitat-sim, habitat vs mesh full vs mesh sparse on ``habitat_poses`` poses."""
     tmp = None
     if scenes_root is None:
-        from solnav.pipeline.sim.demo import generate
+        from solnav.pipeline.demo.generate import generate
 
         tmp = tempfile.TemporaryDirectory(prefix="solnav-bench-")
         scenes_root = Path(tmp.name)

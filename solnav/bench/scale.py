@@ -1,7 +1,7 @@
 """Benchmarks at the scale of real scenes: ``pipeline bench render --curve`` and ``pipeline bench surface``.
 
 * The render curve: frames/s per core of the mesh backend's exact frame (culled, the default) against the
-  scene's triangle count, 2k to 2M, on generated houses (:mod:`pipeline.sim.mp3d_scale`) whose furniture
+  scene's triangle count, 2k to 2M, on generated houses (:mod:`pipeline.demo.mp3d_scale`) whose furniture
   has the same detail at every size: more rooms and floors, not denser rooms, as real houses grow. Beside
   it the frame drawn from every triangle (the reference it must equal, checked pose by pose), what the
   culled frame drew, and habitat-sim (where it imports) on the same poses. The ``--mp3d-scale`` demo house
@@ -25,11 +25,11 @@ from typing import Any
 
 import numpy as np
 
+from solnav.pipeline.demo.houses import STOREY, House, build_house
+from solnav.pipeline.demo.mp3d_scale import DETAIL, build_mp3d_house
 from solnav.pipeline.errors import PipelineError
 from solnav.pipeline.sim.base import CameraConfig, Pose, SimConfig, Simulator
 from solnav.pipeline.sim.mesh import MeshSimulator
-from solnav.pipeline.sim.mp3d_scale import DETAIL, build_mp3d_house
-from solnav.pipeline.sim.synthetic import STOREY, House, build_house
 
 CURVE_DETAIL = 0.08
 """Furniture detail (m) of every house of the curve: about 10k triangles a room."""
@@ -52,7 +52,7 @@ SURFACE_HOUSE = (3, 10, 10, 0.15)
 
 
 def _write(house: House, root: Path) -> Path:
-    from solnav.pipeline.sim.demo import write_scene
+    from solnav.pipeline.demo.scene_files import write_scene
     from solnav.pipeline.sim.scene_io import write_dataset_config
 
     scene_root = root / "scene_datasets" / "synthetic"

@@ -2,9 +2,9 @@
 
 Everything is built from axis-aligned boxes in the habitat world frame (y up, metres, floor top at y = 0; a
 two-storey house's upper floor top at y = :data:`STOREY`, reached by a staircase of solid steps through an
-opening in the slab); :mod:`pipeline.sim.demo` writes them in MP3D's z-up file frame. Every box is one part
-of a ``.house`` object with an mpcat40 category and one colour from :data:`PALETTE`, whose entries cover
-every name of the default colour table.
+opening in the slab); :mod:`pipeline.demo.scene_files` writes them in MP3D's z-up file frame. Every box is
+one part of a ``.house`` object with an mpcat40 category and one colour from :data:`PALETTE`, whose entries
+cover every name of the default colour table.
 """
 
 from __future__ import annotations
@@ -559,16 +559,38 @@ def _build_door(bld: _Builder, d: Door) -> None:
         sill.parts.append(_box(cx - h, -0.05, cz - t, cx + h, 0.0, cz + t, (150, 110, 70)))
 
 
-def _furnish(
-    bld: _Builder, room: Room, doors: list[Door], avoid: list[tuple[float, float, float, float]] = ()
-) -> None:
+Rect = tuple[float, float, float, float]
+"""A floor rectangle (x0, z0, x1, z1)."""
+Item = tuple[str, str, float, float, float, float, str]
+"""A :data:`FURNITURE` entry: category, label, width, height, depth, base height, placement mode."""
+
+
+def _furnish(bld: _Builder, room: Room, doors: list[Door], avoid: list[Rect] = ()) -> None:
     """Place the room kind's furniture against walls / in the centre, keeping doorways and the
     rectangles ``avoid`` (x0, z0, x1, z1) clear."""
-    rng = bld.rng
-    t = WALL_T
-    x0, z0 = room.lo + t
-    x1, z1 = room.hi - t
-    keep: list[tuple[float, float, float, float]] = []
+    x0, z0 = room.lo + WALL_T
+    x1, z1 = room.hi - WALL_T
+    inner = (x0, z0, x1, z1)
+    keep = _door_clearances(room, doors) + list(avoid)
+    placed: list[Rect] = []
+    wall_used: list[tuple[str, float, float, float, float]] = []  # hung items: side, along range, y range
+    for item in FURNITURE[room.kind]:
+        cat, label, w, hgt, _dep, yb, mode = item
+        col = bld.color(BRIGHT if cat not in ("table", "cabinet", "chest_of_drawers", "furniture") else WOOD)
+        word = f"{_color_word(col)} {label}".strip()
+        if mode == "beam":
+            o = bld.obj(cat, room.index, label)
+            zc = float(bld.rng.uniform(z0 + 0.8, z1 - 0.8))
+            o.parts.append(_box(x0, yb, zc - w / 2, x1, yb + hgt, zc + w / 2, col))
+        elif mode == "center":
+            _place_center(bld, room, item, col, word, inner, keep, placed)
+        else:
+            _place_at_wall(bld, room, item, col, word, inner, keep, placed, wall_used)
+
+
+def _door_clearances(room: Room, doors: list[Door]) -> list[Rect]:
+    """The floor in front of and behind each of the room's doorways, kept free of furniture."""
+    keep: list[Rect] = []
     for d in doors:
         if room.index in d.rooms:
             cx, cz = d.center
@@ -576,73 +598,92 @@ def _furnish(
             keep.append(
                 (cx - 1.3, cz - h, cx + 1.3, cz + h) if d.axis == 1 else (cx - h, cz - 1.3, cx + h, cz + 1.3)
             )
-    keep.extend(avoid)
-    placed: list[tuple[float, float, float, float]] = []
-    wall_used: list[tuple[str, float, float, float, float]] = []  # hung items: side, along range, y range
-    items = list(FURNITURE[room.kind])
-    for cat, label, w, hgt, dep, yb, mode in items:
-        col = bld.color(BRIGHT if cat not in ("table", "cabinet", "chest_of_drawers", "furniture") else WOOD)
-        word = f"{_color_word(col)} {label}".strip()
-        if mode == "beam":
-            o = bld.obj(cat, room.index, label)
-            zc = float(rng.uniform(z0 + 0.8, z1 - 0.8))
-            o.parts.append(_box(x0, yb, zc - w / 2, x1, yb + hgt, zc + w / 2, col))
+    return keep
+
+
+def _place_center(
+    bld: _Builder,
+    room: Room,
+    item: Item,
+    col: tuple[int, int, int],
+    word: str,
+    inner: Rect,
+    keep: list[Rect],
+    placed: list[Rect],
+) -> None:
+    """A centre item: a ceiling fixture, or a table (chairs around a dining table) where it fits clear."""
+    cat, label, w, hgt, dep, yb, _mode = item
+    x0, z0, x1, z1 = inner
+    cx, cz = room.center
+    if yb > 1.9:  # ceiling fixture: no footprint
+        o = bld.obj(cat, room.index, label)
+        o.parts.append(_box(cx - w / 2, yb, cz - dep / 2, cx + w / 2, yb + hgt, cz + dep / 2, col))
+        return
+    rect = (cx - w / 2, cz - dep / 2, cx + w / 2, cz + dep / 2)
+    if (x1 - x0) - w < 2.2 or (z1 - z0) - dep < 2.2:
+        return
+    if any(_rects_overlap(rect, k, 0.9) for k in keep + placed):
+        return
+    o = bld.obj(cat, room.index, word)
+    o.parts.append(_box(rect[0], yb, rect[1], rect[2], yb + hgt, rect[3], col))
+    placed.append(rect)
+    if label == "dining table":
+        ccol = bld.color(WOOD + BRIGHT)
+        for dx, dz in ((0.0, -1.0), (0.0, 1.0), (-1.0, 0.0), (1.0, 0.0)):
+            px = cx + dx * (w / 2 + 0.3)
+            pz = cz + dz * (dep / 2 + 0.3)
+            ch = bld.obj("chair", room.index, f"{_color_word(ccol)} chair".strip())
+            ch.parts.append(_box(px - 0.22, 0.0, pz - 0.22, px + 0.22, 0.45, pz + 0.22, ccol))
+            ch.parts.append(_box(px - 0.22, 0.45, pz - 0.22, px + 0.22, 0.95, pz - 0.18, ccol))
+
+
+def _place_at_wall(
+    bld: _Builder,
+    room: Room,
+    item: Item,
+    col: tuple[int, int, int],
+    word: str,
+    inner: Rect,
+    keep: list[Rect],
+    placed: list[Rect],
+    wall_used: list[tuple[str, float, float, float, float]],
+) -> None:
+    """A wall item (standing against a wall, or hung on it: ``onwall``) at the first of 12 random spots
+    that is clear; standing ones get their decorations."""
+    cat, _label, w, hgt, dep, yb, mode = item
+    x0, z0, x1, z1 = inner
+    for _attempt in range(12):
+        side = ("x0", "x1", "z0", "z1")[int(bld.rng.integers(4))]
+        along = (z0, z1) if side in ("x0", "x1") else (x0, x1)
+        if along[1] - along[0] < w + 0.1:
             continue
-        if mode == "center":
-            cx, cz = room.center
-            if yb > 1.9:  # ceiling fixture: no footprint
-                o = bld.obj(cat, room.index, label)
-                o.parts.append(_box(cx - w / 2, yb, cz - dep / 2, cx + w / 2, yb + hgt, cz + dep / 2, col))
+        a = float(bld.rng.uniform(along[0] + 0.05, along[1] - 0.05 - w))
+        b = a + w
+        gap = 0.0 if mode == "onwall" else 0.02
+        if side == "x0":
+            rect = (x0 + gap, a, x0 + gap + dep, b)
+        elif side == "x1":
+            rect = (x1 - gap - dep, a, x1 - gap, b)
+        elif side == "z0":
+            rect = (a, z0 + gap, b, z0 + gap + dep)
+        else:
+            rect = (a, z1 - gap - dep, b, z1 - gap)
+        if mode == "onwall":
+            if any(s == side and a < q1 + 0.1 and q0 < b + 0.1 for s, q0, q1, _y0, _y1 in wall_used):
                 continue
-            rect = (cx - w / 2, cz - dep / 2, cx + w / 2, cz + dep / 2)
-            if (x1 - x0) - w < 2.2 or (z1 - z0) - dep < 2.2:
+            if any(_rects_overlap(rect, k, 0.0) for k in keep):
                 continue
-            if any(_rects_overlap(rect, k, 0.9) for k in keep + placed):
-                continue
-            o = bld.obj(cat, room.index, word)
-            o.parts.append(_box(rect[0], yb, rect[1], rect[2], yb + hgt, rect[3], col))
+        elif any(_rects_overlap(rect, k, 0.05) for k in keep + placed):
+            continue
+        o = bld.obj(cat, room.index, word)
+        o.parts.append(_box(rect[0], yb, rect[1], rect[2], yb + hgt, rect[3], col))
+        if mode == "onwall":
+            wall_used.append((side, a, b, yb, yb + hgt))
+        else:
             placed.append(rect)
-            if label == "dining table":
-                ccol = bld.color(WOOD + BRIGHT)
-                for dx, dz in ((0.0, -1.0), (0.0, 1.0), (-1.0, 0.0), (1.0, 0.0)):
-                    px = cx + dx * (w / 2 + 0.3)
-                    pz = cz + dz * (dep / 2 + 0.3)
-                    ch = bld.obj("chair", room.index, f"{_color_word(ccol)} chair".strip())
-                    ch.parts.append(_box(px - 0.22, 0.0, pz - 0.22, px + 0.22, 0.45, pz + 0.22, ccol))
-                    ch.parts.append(_box(px - 0.22, 0.45, pz - 0.22, px + 0.22, 0.95, pz - 0.18, ccol))
-            continue
-        for _attempt in range(12):
-            side = ("x0", "x1", "z0", "z1")[int(rng.integers(4))]
-            along = (z0, z1) if side in ("x0", "x1") else (x0, x1)
-            if along[1] - along[0] < w + 0.1:
-                continue
-            a = float(rng.uniform(along[0] + 0.05, along[1] - 0.05 - w))
-            b = a + w
-            gap = 0.0 if mode == "onwall" else 0.02
-            if side == "x0":
-                rect = (x0 + gap, a, x0 + gap + dep, b)
-            elif side == "x1":
-                rect = (x1 - gap - dep, a, x1 - gap, b)
-            elif side == "z0":
-                rect = (a, z0 + gap, b, z0 + gap + dep)
-            else:
-                rect = (a, z1 - gap - dep, b, z1 - gap)
-            if mode == "onwall":
-                if any(s == side and a < q1 + 0.1 and q0 < b + 0.1 for s, q0, q1, _y0, _y1 in wall_used):
-                    continue
-                if any(_rects_overlap(rect, k, 0.0) for k in keep):
-                    continue
-            elif any(_rects_overlap(rect, k, 0.05) for k in keep + placed):
-                continue
-            o = bld.obj(cat, room.index, word)
-            o.parts.append(_box(rect[0], yb, rect[1], rect[2], yb + hgt, rect[3], col))
-            if mode == "onwall":
-                wall_used.append((side, a, b, yb, yb + hgt))
-            else:
-                placed.append(rect)
-                wall_used.append((side, a, b, 0.0, yb + hgt))
-                _decorate(bld, room, cat, rect, yb + hgt, side)
-            break
+            wall_used.append((side, a, b, 0.0, yb + hgt))
+            _decorate(bld, room, cat, rect, yb + hgt, side)
+        return
 
 
 def _decorate(bld: _Builder, room: Room, cat: str, rect, top: float, side: str) -> None:

@@ -1,6 +1,6 @@
 """Matterport-scale synthetic houses: 2-3 floors, 15+ rooms, half a million triangles and more.
 
-The demo houses (:mod:`pipeline.sim.synthetic`) are about 1,500 triangles; real MP3D houses are hundreds
+The demo houses (:mod:`pipeline.demo.houses`) are about 1,500 triangles; real MP3D houses are hundreds
 of thousands to millions, over up to three floors. Benchmarks and tests of what depends on scene size
 (rendering, the walkable surface, navigation) need houses of that size in the same file formats, so
 :func:`build_mp3d_house` lays out rooms on a grid per floor with the demo's rooms, doorways, doors, windows
@@ -9,8 +9,8 @@ spends the triangles where a Matterport scan has them: on the furniture. Every f
 tessellated rounded box, and tables and chairs get legs, shelves books, plants leaves, lamps shades (all
 inside the box the demo would have placed, so placement and clearances are the demo's).
 
-:class:`DetailedHouse` is a :class:`~pipeline.sim.synthetic.House` whose parts may be triangle meshes
-(:class:`MeshPart`); :func:`pipeline.sim.demo.write_scene` writes it as any house.
+:class:`DetailedHouse` is a :class:`~pipeline.demo.houses.House` whose parts may be triangle meshes
+(:class:`MeshPart`); :func:`pipeline.demo.scene_files.write_scene` writes it as any house.
 """
 
 from __future__ import annotations
@@ -21,7 +21,7 @@ from functools import lru_cache
 
 import numpy as np
 
-from solnav.pipeline.sim.synthetic import (
+from solnav.pipeline.demo.houses import (
     PALETTE,
     STAIR_ROOM_WIDTH,
     STOREY,
