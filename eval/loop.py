@@ -28,7 +28,7 @@ import numpy as np
 from solnav.eval.policies import Policy
 from solnav.pipeline.episodes import Episode
 from solnav.pipeline.errors import PipelineError
-from solnav.pipeline.obs.actions import Action, to_action
+from solnav.pipeline.obs.actions import CHUNK_SIZE, Action, to_action
 from solnav.pipeline.obs.colors import ColorTable
 from solnav.pipeline.obs.grids import Frame, extract_grids
 from solnav.pipeline.obs.prompt import (
@@ -129,7 +129,9 @@ def run_episode(
             trace.timings["model"].append(time.perf_counter() - t0)
             trace.queries += 1
             if len(chunk) < 2:
-                raise PipelineError(f"policy {policy.name}: expected a chunk of 4 actions, got {chunk}")
+                raise PipelineError(
+                    f"policy {policy.name}: expected a chunk of {CHUNK_SIZE} actions, got {chunk}"
+                )
         if strategy == "first":
             action = chunk[0]
         elif strategy == "chunk":

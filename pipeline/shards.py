@@ -23,6 +23,7 @@ import pyarrow.parquet as pq
 
 from solnav.pipeline.errors import PipelineError, naming
 from solnav.pipeline.jsonio import read_json
+from solnav.pipeline.obs.actions import CHUNK_SIZE
 
 SCHEMA_VERSION = 1
 STATE_DIR = "_state"
@@ -72,7 +73,7 @@ SAMPLES_SCHEMA = pa.schema(
         pa.field("instruction", pa.string()),
         pa.field("step", pa.int32(), nullable=False),
         pa.field("episode_length", pa.int32()),
-        pa.field("actions", pa.list_(pa.int8(), 4)),
+        pa.field("actions", pa.list_(pa.int8(), CHUNK_SIZE)),
         pa.field("frames_key", pa.string()),
         pa.field("frame_steps", pa.list_(pa.int32())),
         pa.field("prompt", pa.string()),

@@ -7,11 +7,11 @@ take their defaults from the checkpoint's spec and refuse a differing setting, n
 values, unless the key is listed in an explicit override (``allow_spec_mismatch``), which is recorded.
 
 What is compared (:meth:`ObservationSpec.flat`): the sensor (resolution, HFOV, sensor height, depth
-range), the action space, the render mode, the grid resolutions, the colour table (by digest; the table
-itself is embedded so a reader can rebuild it), the semantic label set and the prompt config. What is
-recorded but not compared: the backend that rendered the frames (a mesh-converted corpus evaluated in
-habitat is a legitimate conformance check) and the noise a corpus or a training run applied (noise is a
-training augmentation, not an observation setting).
+range), the action space, the action chunk size, the render mode, the grid resolutions, the colour table
+(by digest; the table itself is embedded so a reader can rebuild it), the semantic label set and the
+prompt config. What is recorded but not compared: the backend that rendered the frames (a mesh-converted
+corpus evaluated in habitat is a legitimate conformance check) and the noise a corpus or a training run
+applied (noise is a training augmentation, not an observation setting).
 """
 
 from __future__ import annotations
@@ -25,6 +25,7 @@ from typing import Any
 
 from solnav.pipeline.config import from_dict, to_dict
 from solnav.pipeline.errors import PipelineError
+from solnav.pipeline.obs.actions import CHUNK_SIZE
 from solnav.pipeline.obs.colors import (
     DEFAULT_COLOR_TABLE,
     ColorTable,
@@ -40,6 +41,9 @@ SPEC_VERSION = 2
 READS_VERSIONS = (1, 2)
 """Version 2 added ``semantic_source`` and ``depth_source``; a version-1 spec reads with both
 ``simulator``."""
+LEGACY_CHUNK_SIZE = 4
+"""The chunk size of a spec without ``chunk_size`` (every corpus and checkpoint written before the spec
+recorded it), so they still load and compare equal."""
 SPEC_FILE = "observation_spec.json"
 """The spec's file name in a train output directory."""
 
@@ -72,6 +76,8 @@ class ObservationSpec:
     color_table_rules: dict[str, Any]
     """The table itself (``ColorTable.to_dict()``), so a reader can name colours the same way."""
     prompt: PromptConfig
+    chunk_size: int = CHUNK_SIZE
+    """Actions per sample and per prediction (the action chunk, :data:`pipeline.obs.actions.CHUNK_SIZE`)."""
     semantic_labels: str = SEMANTIC_LABEL_SET
     semantic_digest: str = SEMANTIC_DIGEST
     semantic_source: str = "simulator"
@@ -165,6 +171,7 @@ class ObservationSpec:
             agent = None if agent_doc is None else from_dict(AgentConfig, agent_doc, f"{where}.agent")
             body["resolutions"] = tuple(int(r) for r in body["resolutions"])
             body["overrides"] = tuple(body.get("overrides", ()))
+            body.setdefault("chunk_size", LEGACY_CHUNK_SIZE)
             body["version"] = SPEC_VERSION
             return cls(camera=camera, actions=actions, agent=agent, prompt=prompt, noise=noise, **body)
         except KeyError as exc:

@@ -14,6 +14,7 @@ import typer
 from typer.core import TyperGroup
 
 from solnav.pipeline.errors import PipelineError, naming
+from solnav.pipeline.obs.actions import CHUNK_SIZE
 from solnav.pipeline.obs.prompt import prompt_styles
 
 _CLICK = sys.modules[typer.BadParameter.__module__]
@@ -471,7 +472,7 @@ def predict(
         _emit(report, True)
         return
     brief = {k: report[k] for k in ("split", "samples", "chunk_exact_match", "mean_step_accuracy")}
-    brief.update({f"step{k}_accuracy": report[f"step{k}_accuracy"] for k in range(4)})
+    brief.update({f"step{k}_accuracy": report[f"step{k}_accuracy"] for k in range(CHUNK_SIZE)})
     base = report.get("majority_baseline") or {}
     brief["majority_step0_accuracy"] = base.get("step0_accuracy")
     brief["majority_chunk_exact_match"] = base.get("chunk_exact_match")

@@ -29,7 +29,7 @@ from solnav.pipeline.datacard import languages, schema_section, sources_section,
 from solnav.pipeline.episodes import Episode, Skipped, read_split
 from solnav.pipeline.errors import PipelineError
 from solnav.pipeline.hashing import digest_of, fingerprints, local_files
-from solnav.pipeline.obs.actions import Action, action_chunk
+from solnav.pipeline.obs.actions import CHUNK_SIZE, Action, action_chunk
 from solnav.pipeline.obs.prompt import (
     PromptConfig,
     PromptTemplate,
@@ -493,7 +493,7 @@ def _samples_table(traj: Trajectory, rep: Replay, cfg: ConvertConfig) -> tuple[p
             "step": np.tile(np.arange(n, dtype=np.int32), e),
             "episode_length": np.full(rows, n, dtype=np.int32),
             "actions": pa.FixedSizeListArray.from_arrays(
-                pa.array(np.array(chunks * e, dtype=np.int8).ravel()), 4
+                pa.array(np.array(chunks * e, dtype=np.int8).ravel()), CHUNK_SIZE
             ),
             "frames_key": [traj.frames_key] * rows,
             "frame_steps": pa.array(steps * e, pa.list_(pa.int32())),

@@ -21,10 +21,12 @@ from solnav.cli import app
 from solnav.pipeline.config import load_stage_config
 from solnav.pipeline.corpus import Corpus
 from solnav.pipeline.errors import PipelineError
+from solnav.pipeline.obs.actions import CHUNK_SIZE
 from solnav.pipeline.obs.noise import NoiseConfig, apply_noise
 from solnav.pipeline.obs.prompt import PromptConfig, frame_steps, render_prompt, shown_frames
+from solnav.pipeline.shards import SAMPLES_SCHEMA
 from solnav.pipeline.sim.base import SimConfig, resolve_sim
-from solnav.pipeline.spec import ObservationSpec, check_spec, config_key
+from solnav.pipeline.spec import LEGACY_CHUNK_SIZE, ObservationSpec, check_spec, config_key
 from solnav.stages.augment import AugmentConfig
 from solnav.stages.augment import run as augment
 from solnav.stages.convert import ConvertConfig
@@ -64,6 +66,20 @@ def test_spec_round_trip_differences_and_refusal() -> None:
     assert spec.semantic_source == spec.depth_source == "simulator"
     with pytest.raises(PipelineError, match="missing field 'camera'"):
         ObservationSpec.from_dict({k: v for k, v in doc.items() if k != "camera"})
+
+
+def test_the_chunk_size_is_in_the_spec_and_the_schema() -> None:
+    """One chunk size: the samples schema follows it, the spec records and compares it, and a spec
+    written before it was recorded reads as 4 (so old corpora and checkpoints compare equal)."""
+    spec = _spec()
+    assert spec.chunk_size == CHUNK_SIZE == SAMPLES_SCHEMA.field("actions").type.list_size
+    doc = json.loads(json.dumps(spec.to_dict()))
+    old = ObservationSpec.from_dict({k: v for k, v in doc.items() if k != "chunk_size"})
+    assert old == spec.with_changes(chunk_size=LEGACY_CHUNK_SIZE)
+    other = spec.with_changes(chunk_size=CHUNK_SIZE + 4)
+    assert spec.differences(other) == [("chunk_size", CHUNK_SIZE, CHUNK_SIZE + 4)]
+    with pytest.raises(PipelineError, match=rf"^chunk_size: eval has {CHUNK_SIZE + 4}"):
+        check_spec(spec, other, what="eval", reference="ck")
 
 
 def test_convert_records_the_spec_and_old_manifests_still_read(

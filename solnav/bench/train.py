@@ -31,6 +31,8 @@ from typing import Any
 
 import numpy as np
 
+from solnav.pipeline.obs.actions import CHUNK_SIZE, NUM_ACTIONS
+
 LAYOUTS = ("paper", "compact")
 ATTENTION = ("sdpa", "eager")
 R2R_TRAIN_EPISODES = 10_819
@@ -123,7 +125,7 @@ def _one(spec: dict[str, Any]) -> dict[str, Any]:
     length = max(len(x) for x in ids)
     input_ids = torch.tensor([[151643] * (length - len(x)) + x for x in ids], device=device)  # left padded
     mask = torch.tensor([[0] * (length - len(x)) + [1] * len(x) for x in ids], device=device)
-    labels = torch.randint(0, 4, (spec["batch"], 4), device=device)
+    labels = torch.randint(0, NUM_ACTIONS, (spec["batch"], CHUNK_SIZE), device=device)
     amp = torch.autocast(device.type, dtype=torch.bfloat16, enabled=spec["dtype"] == "bf16")
     if device.type == "cuda":
         torch.cuda.reset_peak_memory_stats()
