@@ -28,7 +28,7 @@ from solnav.pipeline.jsonio import loads
 from solnav.pipeline.obs.actions import ACTION_NAMES, Action
 from solnav.pipeline.obs.segment import SegmentConfig, model_source
 from solnav.pipeline.obs.semantics import MPCAT40
-from solnav.pipeline.sim.base import ActionSpaceConfig, CameraConfig
+from solnav.pipeline.sim.base import ActionSpaceConfig, CameraConfig, clip_depth
 from solnav.pipeline.sim.replay import Replay
 
 HABITAT_ACTIONS = {"0": "stop", "1": "move_forward", "2": "turn_left", "3": "turn_right"}
@@ -318,11 +318,15 @@ def _feature(
     return iter(lerobot.array_column(table.column(key), ds.features[key]["shape"]))
 
 
-def _depth(raw: np.ndarray | None, shape: tuple[int, int], cfg: LeRobotConfig) -> np.ndarray:
+def _depth(
+    raw: np.ndarray | None, shape: tuple[int, int], cfg: LeRobotConfig, camera: CameraConfig
+) -> np.ndarray:
+    """Stored depth in metres, clipped to the camera's range like a simulator's frames (every cell 0
+    without a depth feature)."""
     if raw is None:
         return np.zeros(shape, dtype=np.float32)
     d = raw[..., 0] if raw.ndim == 3 else raw
-    return (d.astype(np.float64) / cfg.depth_scale).astype(np.float32)
+    return clip_depth((d.astype(np.float64) / cfg.depth_scale).astype(np.float32), camera)
 
 
 def _check_frame(t: int, rgb: np.ndarray, camera: CameraConfig) -> None:
@@ -403,7 +407,7 @@ def play_back(
     try:
         for t, (rgb, depth, sem) in enumerate(_pixels(ds, ep, table, cfg)):
             _check_frame(t, rgb, camera)
-            batch.append((rgb, _depth(depth, rgb.shape[:2], cfg), sem))
+            batch.append((rgb, _depth(depth, rgb.shape[:2], cfg, camera), sem))
             timing["decode_s"] += time.perf_counter() - t0
             if len(batch) == (cfg.segment.batch_size if seg is not None else 1):
                 flush()

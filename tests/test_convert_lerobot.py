@@ -102,6 +102,35 @@ def test_grids_match_convert_on_the_same_frames(
     assert _prompts(reference) == _prompts(tmp_path / "out")  # same grids, actions and instructions
 
 
+def test_recorded_depth_is_clipped_as_the_spec_says(rendered: list, demo_root: Path, tmp_path: Path) -> None:
+    """Recorded depth outside the camera's range is clipped like a simulator's: frames exported with a
+    0-10 m range and read with a 0.5-2 m camera give the grids of the simulator rendering with it."""
+    narrow = {**SIM, "camera": {**SIM["camera"], "min_depth": 0.5, "max_depth": 2.0}}
+    data = export(
+        tmp_path / "data", rendered, version="v3.0", keep=("observation.depth", "observation.semantic")
+    )
+    _convert(data, tmp_path / "out", sim=narrow)
+    ds = demo_root / "datasets" / "R2R_VLNCE_synthetic"
+    cfg = {
+        "episodes": ds,
+        "scenes": demo_root / "scene_datasets",
+        "out": tmp_path / "ref",
+        "splits": ["train"],
+    }
+    run(
+        from_dict(ConvertConfig, {**cfg, "limit": N, "share_paths": False, "sim": narrow}, "convert"),
+        progress=False,
+    )
+    ref, got = _frames(tmp_path / "ref"), _frames(tmp_path / "out")
+    ids = sorted(got, key=lambda e: int(e.split("/")[-1]))
+    depth_columns = [c for c in GRID_COLUMNS if c.startswith("depth")]
+    for (ep, _), eid in zip(rendered, ids, strict=True):
+        for col in depth_columns:
+            assert [r[col] for r in ref[ep.episode_id]] == [r[col] for r in got[eid]], col
+    cells = [v for rows in got.values() for r in rows for v in r["depth_6"]]
+    assert max(cells) == 2.0 and all(v == 0.0 or 0.5 <= v <= 2.0 for v in cells)
+
+
 def test_video_rgb_with_model_semantics_and_train_eval_accept(
     rendered: list, reference: Path, tmp_path: Path
 ) -> None:

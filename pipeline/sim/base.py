@@ -41,6 +41,14 @@ class CameraConfig:
             )
 
 
+def clip_depth(depth: np.ndarray, camera: CameraConfig) -> np.ndarray:
+    """The depth rule of every frame source (both backends and recorded frames), so a frame means what
+    the observation spec's camera says: a reading (> 0) is clipped to ``[min_depth, max_depth]`` like
+    VLN-CE's depth sensor; no reading (0, a miss, negative, NaN) is 0. float32 metres (z-depth)."""
+    d = np.asarray(depth, dtype=np.float32)
+    return np.where(d > 0, np.clip(d, camera.min_depth, camera.max_depth), 0.0).astype(np.float32)
+
+
 @dataclass(frozen=True)
 class AgentConfig:
     height: float = 1.5

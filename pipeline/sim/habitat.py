@@ -38,7 +38,14 @@ import numpy as np
 from solnav.pipeline.errors import PipelineError, SetupError
 from solnav.pipeline.obs.actions import Action
 from solnav.pipeline.obs.semantics import MPCAT40, MPCAT40_INDEX, normalize_category
-from solnav.pipeline.sim.base import Observation, Pose, SimConfig, quaternion_from_yaw, yaw_from_quaternion
+from solnav.pipeline.sim.base import (
+    Observation,
+    Pose,
+    SimConfig,
+    clip_depth,
+    quaternion_from_yaw,
+    yaw_from_quaternion,
+)
 from solnav.pipeline.sim.mesh import _stratified
 from solnav.pipeline.sim.scene_io import UNLABELED, VOID, find_dataset_config, scene_files
 
@@ -292,8 +299,7 @@ class HabitatSimulator:
         obs = self._require().get_sensor_observations()
         cam = self.config.camera
         rgb = np.asarray(obs["rgb"])[..., :3].astype(np.uint8)
-        depth = np.asarray(obs["depth"], dtype=np.float32)
-        depth = np.where(depth > 0, np.clip(depth, cam.min_depth, cam.max_depth), 0.0).astype(np.float32)
+        depth = clip_depth(obs["depth"], cam)
         ids = np.asarray(obs["semantic"]).astype(np.int64)
         lut = self._lut
         sem = np.where(ids < len(lut), lut[np.clip(ids, 0, len(lut) - 1)], VOID).astype(np.int32)

@@ -37,7 +37,7 @@ from embreex.mesh_construction import TriangleMesh
 from solnav.pipeline.errors import PipelineError
 from solnav.pipeline.obs.actions import Action
 from solnav.pipeline.obs.semantics import MPCAT40
-from solnav.pipeline.sim.base import Observation, Pose, SimConfig
+from solnav.pipeline.sim.base import Observation, Pose, SimConfig, clip_depth
 from solnav.pipeline.sim.culling import MeshBVH, rasterize_culled
 from solnav.pipeline.sim.navmap import NAV_CELL, NavGrid, NavMap, build_navmap
 from solnav.pipeline.sim.navmesh import navmesh_navmap, navmesh_surface, read_navmesh
@@ -197,14 +197,14 @@ def _stamps(glb: Path) -> tuple[tuple[str, int, int], ...]:
 
 
 @numba.njit(cache=True)
-def _pixels_kernel(prim, tfar, sem_prim, flat, flat_rgb, face_cat, lo, hi, depth, rgb, sem, shaded):  # noqa: ANN001  # pragma: no cover
-    """One pass over a frame's hits: z-depth clipped to [lo, hi], the colour of one-colour faces (the
-    others marked in ``shaded``), the category of the semantic triangle; misses stay 0 / black / void.
-    The same values as numpy's masked ``clip`` and gathers, without their temporaries."""
+def _pixels_kernel(prim, tfar, sem_prim, flat, flat_rgb, face_cat, depth, rgb, sem, shaded):  # noqa: ANN001  # pragma: no cover
+    """One pass over a frame's hits: z-depth, the colour of one-colour faces (the others marked in
+    ``shaded``), the category of the semantic triangle; misses stay 0 / black / void. The same values
+    as numpy's masked gathers, without their temporaries."""
     for i in range(prim.shape[0]):
         k = prim[i]
         if k >= 0:
-            depth[i] = min(max(tfar[i], lo), hi)
+            depth[i] = tfar[i]
             if flat[k]:
                 rgb[i, 0], rgb[i, 1], rgb[i, 2] = flat_rgb[k, 0], flat_rgb[k, 1], flat_rgb[k, 2]
             else:
@@ -534,13 +534,13 @@ class MeshSimulator:
         shaded = np.zeros(n, dtype=np.bool_)
         _pixels_kernel(
             prim, hit["tfar"], prim if sem_prim is None else sem_prim, flat, flat_rgb, scene.face_category,
-            float(cam.min_depth), float(cam.max_depth), depth, rgb, sem, shaded,
+            depth, rgb, sem, shaded,
         )  # fmt: skip
         if shaded.any():  # textured or vertex-interpolated faces
             rgb[shaded] = scene.render.shade(prim[shaded], hit["u"][shaded], hit["v"][shaded])
         return Observation(
             rgb=rgb.reshape(*shape, 3),
-            depth=depth.reshape(shape),
+            depth=clip_depth(depth.reshape(shape), cam),
             semantic=sem.reshape(shape),
             semantic_table=MPCAT40,
             sparse=sparse,
