@@ -35,7 +35,7 @@ from solnav.pipeline.obs.colors import (
 from solnav.pipeline.obs.noise import NoiseConfig
 from solnav.pipeline.obs.prompt import PromptConfig, prompt_config_from_dict
 from solnav.pipeline.obs.semantics import MPCAT40
-from solnav.pipeline.sim.base import ActionSpaceConfig, AgentConfig, CameraConfig, SimConfig
+from solnav.pipeline.sim.base import BACKENDS, ActionSpaceConfig, AgentConfig, CameraConfig, SimConfig
 
 SPEC_VERSION = 2
 READS_VERSIONS = (1, 2)
@@ -129,7 +129,7 @@ class ObservationSpec:
     def sim_config(self) -> SimConfig:
         """Simulator settings that reproduce these observations (eval's default when it names none)."""
         return SimConfig(
-            backend=self.backend if self.backend in ("mesh", "habitat") else "mesh",  # type: ignore[arg-type]
+            backend=self.backend if self.backend in BACKENDS else SimConfig.backend,
             camera=self.camera,
             agent=self.agent or AgentConfig(),
             actions=self.actions,

@@ -12,6 +12,7 @@ from pathlib import Path
 from typing import Any
 
 from solnav.pipeline import __version__
+from solnav.pipeline.sim.base import BACKENDS
 
 PACKAGES = (
     "numpy", "numba", "pyarrow", "trimesh", "embreex", "plyfile", "ray", "datasets", "duckdb", "polars",
@@ -33,6 +34,11 @@ def _backend(module: str) -> str:
     except Exception as exc:  # any import failure is a finding to report, not a crash
         return f"unavailable: {type(exc).__name__}: {exc}"
     return "ok"
+
+
+def backend_status() -> dict[str, str]:
+    """Every registered simulator backend: whether the library it needs imports."""
+    return {name: _backend(b.requires) for name, b in BACKENDS.items()}
 
 
 def _devices() -> dict[str, Any]:
@@ -70,10 +76,7 @@ def report() -> dict[str, Any]:
         "python": sys.version.split()[0],
         "platform": platform.platform(),
         "packages": {p: _version(p) or "missing" for p in PACKAGES},
-        "backends": {
-            "mesh": _backend("embreex"),
-            "habitat": _backend("habitat_sim"),
-        },
+        "backends": backend_status(),
         "habitat_sim": _habitat(),
         "devices": _devices(),
     }

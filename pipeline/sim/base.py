@@ -63,10 +63,30 @@ class ActionSpaceConfig:
 
 
 @dataclass(frozen=True)
+class Backend:
+    """A simulator backend: its class, imported only when a simulator is made (so an optional library
+    such as habitat-sim is imported by the jobs that use it alone), and the library it needs."""
+
+    target: str
+    """``module:Class``: the :class:`Simulator` implementation, constructed with a :class:`SimConfig`."""
+    requires: str
+    """The module the backend cannot run without (``pipeline doctor`` reports whether it imports)."""
+
+
+BACKENDS: dict[str, Backend] = {
+    "mesh": Backend("solnav.pipeline.sim.mesh:MeshSimulator", "embreex"),
+    "habitat": Backend("solnav.pipeline.sim.habitat:HabitatSimulator", "habitat_sim"),
+}
+"""Every simulator backend, by the name ``sim.backend`` takes. Adding one: its module, and one entry here
+(``docs/contracts.md``, "Adding a simulator backend")."""
+
+
+@dataclass(frozen=True)
 class SimConfig:
     """What a backend needs to open scenes; ``preset`` fills camera/agent/actions, explicit keys win."""
 
-    backend: Literal["mesh", "habitat"] = "mesh"
+    backend: str = "mesh"
+    """A name in :data:`BACKENDS`."""
     preset: str = "r2r_ce"
     camera: CameraConfig = field(default_factory=CameraConfig)
     agent: AgentConfig = field(default_factory=AgentConfig)
@@ -90,6 +110,9 @@ class SimConfig:
     gpu_device_id: int = 0
 
     def __post_init__(self) -> None:
+        if self.backend not in BACKENDS:
+            choices = ", ".join(repr(b) for b in BACKENDS)
+            raise PipelineError(f"sim.backend: expected one of {choices}, got {self.backend!r}")
         if self.depth_range and (
             len(self.depth_range) != 2 or not 0 <= self.depth_range[0] < self.depth_range[1]
         ):
