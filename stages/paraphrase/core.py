@@ -239,113 +239,144 @@ def paraphrase_instructions(
     variants and are counted; nothing here raises for a bad answer.
     """
     t0 = time.perf_counter()
-    template: Template = load_template(cfg.template)
-    vcfg = ValidationConfig(
-        min_length_ratio=cfg.min_length_ratio,
-        max_length_ratio=cfg.max_length_ratio,
-        max_similarity=cfg.max_similarity,
-        min_word_overlap=cfg.min_word_overlap,
-        check_language=cfg.check_language,
-        check_directions=cfg.check_directions,
-    )
     language: dict[str, str] = {}
     for text, lang in items:
         language.setdefault(text, lang)
-    out = ParaphraseOutcome(variants={t: [] for t in language}, instructions=len(language))
-    seen: dict[str, set[str]] = {t: set() for t in language}
-    tried: Counter[str] = Counter()
-    failed: set[str] = set()
     bar = _Progress(len(language), progress)
-    done = 0
-
-    def key(text: str, seed: int) -> str:
-        return cache_key(cfg.backend, cfg.model, template.digest, text, seed)
-
-    def judge(text: str, seeds: list[int], answers: dict[tuple[str, int], str]) -> bool:
-        """Judge one instruction's answers of this round in seed order (independent of arrival order);
-        True if it needs another round."""
-        for seed in seeds:
-            if (text, seed) not in answers:
-                continue
-            cand = clean(answers.pop((text, seed)))
-            reason = check(text, cand, seen[text], vcfg, language[text])
-            if reason:
-                out.rejected[reason] += 1
-                continue
-            seen[text].add(normalize(cand))
-            out.variants[text].append(cand)
-            out.accepted += 1
-        return len(out.variants[text]) < cfg.variants and tried[text] < cfg.candidates and text not in failed
-
-    def settle(text: str, seeds: list[int], answers: dict[tuple[str, int], str], still: list[str]) -> int:
-        """Judge a fully answered instruction; queue it for the next round or count it done (1)."""
-        if judge(text, seeds, answers):
-            still.append(text)
-            return 0
-        return 1
-
-    made: Backend | None = None
-    open_list = sorted(language)
     with ParaphraseCache(cache_path) as cache:
+        run = _Run(cfg, language, cache, bar, backend)
         try:
+            open_list = sorted(language)
             while open_list:
-                # A round: each open instruction asks for the variants it still lacks, with fresh seeds.
-                round_seeds: dict[str, list[int]] = {}
-                for text in open_list:
-                    need = min(cfg.variants - len(out.variants[text]), cfg.candidates - tried[text])
-                    round_seeds[text] = [cfg.seed + tried[text] + k for k in range(need)]
-                    tried[text] += need
-                    out.requests += need
-                answers: dict[tuple[str, int], str] = {}
-                missing: list[Request] = []
-                pending: Counter[str] = Counter()
-                for text, seeds in round_seeds.items():
-                    for seed in seeds:
-                        hit = cache.get(key(text, seed))
-                        if hit is None:
-                            missing.append(Request(text, seed, template.messages(text, language[text])))
-                            pending[text] += 1
-                        else:
-                            answers[(text, seed)] = hit
-                            out.cache_hits += 1
-                still: list[str] = []
-                for text in round_seeds:
-                    if not pending[text]:
-                        done += settle(text, round_seeds[text], answers, still)
-                bar.update(done, out.cache_hits, sum(out.rejected.values()))
-                if missing:
-                    if made is None:
-                        made = backend or make_backend(cfg)
-                    # closing(): on an interrupt the backend drops its queue at once, not at GC.
-                    with closing(made.generate(missing)) as answered:
-                        for i, text_out, error in answered:
-                            req = missing[i]
-                            out.calls += 1
-                            if error is not None:
-                                out.errors[error.split(":")[0]] += 1
-                                failed.add(req.instruction)
-                            else:
-                                cache.put(
-                                    key(req.instruction, req.seed),
-                                    cfg.backend,
-                                    cfg.model,
-                                    template.digest,
-                                    req.instruction,
-                                    req.seed,
-                                    text_out,
-                                )
-                                answers[(req.instruction, req.seed)] = text_out
-                            pending[req.instruction] -= 1
-                            if not pending[req.instruction]:
-                                done += settle(req.instruction, round_seeds[req.instruction], answers, still)
-                                bar.update(done, out.cache_hits, sum(out.rejected.values()))
-                open_list = sorted(still)
+                open_list = run.round(open_list)
         finally:
             bar.close()
-            if made is not None and backend is None:
-                made.close()
-    out.failed = {t for t in failed if not out.variants[t]}
+            if run.made is not None and backend is None:
+                run.made.close()
+    out = run.out
+    out.failed = {t for t in run.failed if not out.variants[t]}
     out.failed_instructions = len(out.failed)
     out.short_instructions = sum(1 for t, v in out.variants.items() if 0 < len(v) < cfg.variants)
     out.seconds = time.perf_counter() - t0
     return out
+
+
+class _Run:
+    """The state of one :func:`paraphrase_instructions` call: what each instruction was asked, what it
+    kept, and the backend once one was needed."""
+
+    def __init__(
+        self,
+        cfg: ParaphraseConfig,
+        language: dict[str, str],
+        cache: ParaphraseCache,
+        bar: _Progress,
+        backend: Backend | None,
+    ) -> None:
+        self.cfg, self.language, self.cache, self.bar, self.backend = cfg, language, cache, bar, backend
+        self.template: Template = load_template(cfg.template)
+        self.vcfg = ValidationConfig(
+            min_length_ratio=cfg.min_length_ratio,
+            max_length_ratio=cfg.max_length_ratio,
+            max_similarity=cfg.max_similarity,
+            min_word_overlap=cfg.min_word_overlap,
+            check_language=cfg.check_language,
+            check_directions=cfg.check_directions,
+        )
+        self.out = ParaphraseOutcome(variants={t: [] for t in language}, instructions=len(language))
+        self.seen: dict[str, set[str]] = {t: set() for t in language}
+        self.tried: Counter[str] = Counter()
+        self.failed: set[str] = set()
+        self.done = 0
+        self.made: Backend | None = None
+
+    def key(self, text: str, seed: int) -> str:
+        return cache_key(self.cfg.backend, self.cfg.model, self.template.digest, text, seed)
+
+    def round(self, open_list: list[str]) -> list[str]:
+        """A round: each open instruction asks for the variants it still lacks, with fresh seeds; the
+        instructions that need another round."""
+        cfg, out = self.cfg, self.out
+        seeds: dict[str, list[int]] = {}
+        for text in open_list:
+            need = min(cfg.variants - len(out.variants[text]), cfg.candidates - self.tried[text])
+            seeds[text] = [cfg.seed + self.tried[text] + k for k in range(need)]
+            self.tried[text] += need
+            out.requests += need
+        answers: dict[tuple[str, int], str] = {}
+        missing: list[Request] = []
+        pending: Counter[str] = Counter()
+        for text, text_seeds in seeds.items():
+            for seed in text_seeds:
+                hit = self.cache.get(self.key(text, seed))
+                if hit is None:
+                    missing.append(Request(text, seed, self.template.messages(text, self.language[text])))
+                    pending[text] += 1
+                else:
+                    answers[(text, seed)] = hit
+                    out.cache_hits += 1
+        still: list[str] = []
+        for text in seeds:
+            if not pending[text]:
+                self.settle(text, seeds[text], answers, still)
+        self.update_bar()
+        if missing:
+            self.ask(missing, seeds, answers, pending, still)
+        return sorted(still)
+
+    def ask(
+        self,
+        missing: list[Request],
+        seeds: dict[str, list[int]],
+        answers: dict[tuple[str, int], str],
+        pending: Counter[str],
+        still: list[str],
+    ) -> None:
+        """Send the uncached requests; cache each answer, and judge an instruction once all of its
+        requests of the round are back."""
+        cfg, out = self.cfg, self.out
+        if self.made is None:
+            self.made = self.backend or make_backend(cfg)
+        # closing(): on an interrupt the backend drops its queue at once, not at GC.
+        with closing(self.made.generate(missing)) as answered:
+            for i, text_out, error in answered:
+                req = missing[i]
+                out.calls += 1
+                if error is not None:
+                    out.errors[error.split(":")[0]] += 1
+                    self.failed.add(req.instruction)
+                else:
+                    key = self.key(req.instruction, req.seed)
+                    digest = self.template.digest
+                    self.cache.put(key, cfg.backend, cfg.model, digest, req.instruction, req.seed, text_out)
+                    answers[(req.instruction, req.seed)] = text_out
+                pending[req.instruction] -= 1
+                if not pending[req.instruction]:
+                    self.settle(req.instruction, seeds[req.instruction], answers, still)
+                    self.update_bar()
+
+    def settle(
+        self, text: str, seeds: list[int], answers: dict[tuple[str, int], str], still: list[str]
+    ) -> None:
+        """Judge a fully answered instruction's answers in seed order (independent of arrival order);
+        queue it for the next round or count it done."""
+        out = self.out
+        for seed in seeds:
+            if (text, seed) not in answers:
+                continue
+            cand = clean(answers.pop((text, seed)))
+            reason = check(text, cand, self.seen[text], self.vcfg, self.language[text])
+            if reason:
+                out.rejected[reason] += 1
+                continue
+            self.seen[text].add(normalize(cand))
+            out.variants[text].append(cand)
+            out.accepted += 1
+        more = len(out.variants[text]) < self.cfg.variants and self.tried[text] < self.cfg.candidates
+        if more and text not in self.failed:
+            still.append(text)
+        else:
+            self.done += 1
+
+    def update_bar(self) -> None:
+        self.bar.update(self.done, self.out.cache_hits, sum(self.out.rejected.values()))
