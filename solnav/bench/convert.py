@@ -81,21 +81,17 @@ def _warm_up(cfg: Any) -> None:
     sim.close()
 
 
-def _per_frame_reference(cfg: Any, max_frames: int) -> dict[str, Any]:
-    """Same poses, three per-frame paths: the exact frame rasterised + extract_grids (the default), the
-    sparse sample + extract_grids, and one ray per pixel + extract_grids_reference (the reference)."""
+def _gt_poses(cfg: Any, max_frames: int) -> list[tuple[Path, Any]]:
+    """(scene, pose) of the first ``max_frames`` steps of the first split's gt trajectories."""
     from solnav.pipeline.episodes import read_split
-    from solnav.pipeline.obs.grids import extract_grids, extract_grids_reference
-    from solnav.pipeline.obs.prompt import frame_steps, render_prompt
     from solnav.pipeline.sim import make_simulator
     from solnav.pipeline.sim.base import Pose
     from solnav.stages.convert import group_trajectories
 
-    sim_cfg = cfg.sim  # presets already resolved by ConvertConfig
     eps = read_split(cfg.dataset, cfg.episodes, cfg.splits[0], cfg.scenes).episodes
     trajs, _ = group_trajectories(eps, "gt", True)
     poses: list[tuple[Path, Pose]] = []
-    walker = make_simulator(sim_cfg)
+    walker = make_simulator(cfg.sim)
     for tr in trajs:
         walker.open_scene(tr.scene_path)
         walker.set_pose(Pose(np.asarray(tr.start_position), tr.start_yaw))
@@ -104,7 +100,18 @@ def _per_frame_reference(cfg: Any, max_frames: int) -> dict[str, Any]:
             walker.step(a)
         if len(poses) >= max_frames:
             break
-    poses = poses[:max_frames]
+    return poses[:max_frames]
+
+
+def _per_frame_reference(cfg: Any, max_frames: int) -> dict[str, Any]:
+    """Same poses, three per-frame paths: the exact frame rasterised + extract_grids (the default), the
+    sparse sample + extract_grids, and one ray per pixel + extract_grids_reference (the reference)."""
+    from solnav.pipeline.obs.grids import extract_grids, extract_grids_reference
+    from solnav.pipeline.obs.prompt import frame_steps, render_prompt
+    from solnav.pipeline.sim import make_simulator
+
+    sim_cfg = cfg.sim  # presets already resolved by ConvertConfig
+    poses = _gt_poses(cfg, max_frames)
     out: dict[str, Any] = {"frames": len(poses)}
     results = {}
     for name, render, extract in (
