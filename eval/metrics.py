@@ -1,4 +1,4 @@
-"""VLN-CE episode metrics: NE, SR, OS, SPL, path length, nDTW, SDTW (``spec/vlnce.md``).
+"""VLN-CE episode metrics: NE, SR, OS, SPL, path length, nDTW, SDTW (``docs/formats.md``).
 
 Definitions follow habitat-lab v0.1.7 (``habitat/tasks/nav/nav.py``: Success, SPL, DistanceToGoal) and
 VLN-CE (``habitat_extensions/measures.py``: PathLength, OracleSuccess, NDTW, SDTW):

@@ -1,4 +1,4 @@
-"""R2R-CE and RxR-CE episode + ground-truth readers (layouts and fields in ``spec/vlnce.md``).
+"""R2R-CE and RxR-CE episode + ground-truth readers (layouts and fields in ``docs/formats.md``).
 
 Whole-file problems (a truncated gzip, malformed JSON, a wrong top-level shape, a duplicate id) raise
 :class:`~pipeline.errors.PipelineError` naming the file. Per-episode problems (a missing or mistyped

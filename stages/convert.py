@@ -309,7 +309,7 @@ def _simulator(sim_cfg: SimConfig) -> Any:
 
 
 def _derive_actions(sim: Any, traj: Trajectory, cfg: ConvertConfig) -> list[int]:
-    """spec/vlnce.md "Re-deriving expert actions", with the follower the demo generator also uses."""
+    """docs/formats.md "Re-deriving expert actions", with the follower the demo generator also uses."""
     from solnav.pipeline.sim.follow import follow_waypoints
 
     if not traj.waypoints:

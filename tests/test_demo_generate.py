@@ -1,5 +1,5 @@
 """The synthetic demo: MP3D-format files that the real readers load, R2R-CE / RxR-CE episode files that
-follow spec/vlnce.md, and gt actions that replay exactly in the mesh backend."""
+follow docs/formats.md, and gt actions that replay exactly in the mesh backend."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Metric functions against hand-computed trajectories (spec/vlnce.md)."""
+"""Metric functions against hand-computed trajectories (docs/formats.md)."""
 
 from __future__ import annotations
 

@@ -24,7 +24,7 @@ REFERENCE_NAMES = (
     "light_gray", "gray", "white", "black", "brown", "light_brown", "beige", "orange", "dark_orange",
     "yellow", "dark_yellow", "yellow_green", "blue", "blue_purple", "rose_red", "light_blue",
 )  # fmt: skip
-"""Every colour name seen in the SOL-Nav authors' published prompts (spec/vlnce.md, and light_blue)."""
+"""Every colour name seen in the SOL-Nav authors' published prompts (DaojiePENG/sol-nav), and light_blue."""
 BASIC_HUES = ("red", "green", "cyan", "purple", "pink", "magenta")
 
 

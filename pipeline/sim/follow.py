@@ -1,6 +1,6 @@
 """Expert actions from a greedy geodesic follower, through the Simulator protocol (either backend).
 
-The procedure of ``spec/vlnce.md`` ("Re-deriving expert actions"): from the start pose, for each
+The procedure of ``docs/formats.md`` ("Re-deriving expert actions"): from the start pose, for each
 waypoint ask the follower for actions until it answers STOP (never sending the intermediate STOPs),
 then append one final STOP. The demo generator makes its gt actions this way, so re-deriving them in
 the same action space reproduces them.
