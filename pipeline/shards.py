@@ -23,6 +23,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from solnav.pipeline.errors import PipelineError, naming
+from solnav.pipeline.obs.actions import CHUNK_SIZE
 
 SCHEMA_VERSION = 1
 TMP_MARK = ".tmp-"
@@ -69,7 +70,7 @@ SAMPLES_SCHEMA = pa.schema(
         pa.field("instruction", pa.string()),
         pa.field("step", pa.int32(), nullable=False),
         pa.field("episode_length", pa.int32()),
-        pa.field("actions", pa.list_(pa.int8(), 4)),
+        pa.field("actions", pa.list_(pa.int8(), CHUNK_SIZE)),
         pa.field("frames_key", pa.string()),
         pa.field("frame_steps", pa.list_(pa.int32())),
         pa.field("prompt", pa.string()),

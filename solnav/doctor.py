@@ -6,10 +6,13 @@ import importlib
 import os
 import platform
 import sys
+import tempfile
 from importlib.metadata import PackageNotFoundError, version
+from pathlib import Path
 from typing import Any
 
 from solnav.pipeline import __version__
+from solnav.pipeline.sim.base import BACKENDS
 
 PACKAGES = (
     "numpy", "numba", "pyarrow", "trimesh", "embreex", "plyfile", "ray", "datasets", "duckdb", "polars",
@@ -33,6 +36,11 @@ def _backend(module: str) -> str:
     return "ok"
 
 
+def backend_status() -> dict[str, str]:
+    """Every registered simulator backend: whether the library it needs imports."""
+    return {name: _backend(b.requires) for name, b in BACKENDS.items()}
+
+
 def _devices() -> dict[str, Any]:
     info: dict[str, Any] = {"cpu_count": os.cpu_count()}
     try:
@@ -52,9 +60,12 @@ def _habitat() -> dict[str, Any]:
     status = _backend("habitat_sim")
     if status != "ok":
         return {"status": status}
+    from solnav.pipeline.demo.generate import generate
     from solnav.pipeline.sim.habitat import probe
 
-    return {"status": "ok", **probe()}
+    with tempfile.TemporaryDirectory(prefix="solnav-probe-") as tmp:
+        generate(Path(tmp), scenes=1, episodes_per_scene=1, seed=0, fmt="r2r", progress=False)
+        return {"status": "ok", **probe(next(Path(tmp).rglob("*.glb")))}
 
 
 def report() -> dict[str, Any]:
@@ -65,10 +76,7 @@ def report() -> dict[str, Any]:
         "python": sys.version.split()[0],
         "platform": platform.platform(),
         "packages": {p: _version(p) or "missing" for p in PACKAGES},
-        "backends": {
-            "mesh": _backend("embreex"),
-            "habitat": _backend("habitat_sim"),
-        },
+        "backends": backend_status(),
         "habitat_sim": _habitat(),
         "devices": _devices(),
     }

@@ -12,7 +12,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import pyarrow as pa
 
-from solnav.pipeline.obs.actions import action_chunk
+from solnav.pipeline.obs.actions import CHUNK_SIZE, action_chunk
 from solnav.pipeline.obs.prompt import (
     PromptTemplate,
     frame_steps,
@@ -126,7 +126,7 @@ def samples_table(traj: Trajectory, rep: Replay, cfg: ConvertConfig) -> tuple[pa
             "step": np.tile(np.arange(n, dtype=np.int32), e),
             "episode_length": np.full(rows, n, dtype=np.int32),
             "actions": pa.FixedSizeListArray.from_arrays(
-                pa.array(np.array(chunks * e, dtype=np.int8).ravel()), 4
+                pa.array(np.array(chunks * e, dtype=np.int8).ravel()), CHUNK_SIZE
             ),
             "frames_key": [traj.frames_key] * rows,
             "frame_steps": pa.array(steps * e, pa.list_(pa.int32())),
