@@ -1,15 +1,13 @@
-"""VLN-CE episode metrics: NE, SR, OS, SPL, path length, nDTW, SDTW (``spec/vlnce.md``).
+"""VLN-CE episode metrics (NE, SR, OS, SPL, PL, nDTW, SDTW), one registered class each, and their
+summaries, intervals, paired differences and tables.
 
-Definitions follow habitat-lab v0.1.7 (``habitat/tasks/nav/nav.py``: Success, SPL, DistanceToGoal) and
-VLN-CE (``habitat_extensions/measures.py``: PathLength, OracleSuccess, NDTW, SDTW):
-
-- positions ``p_0 .. p_T`` (``p_0`` the start, one per executed action, STOP included), goal distances
-  ``geo(p_t, g)`` from the simulator (``inf`` where the goal is unreachable);
-- NE = ``geo(p_T, g)``; success = STOP called **and** NE ``< 3.0`` (strict; a timeout never succeeds);
-- OS = any ``geo(p_t, g) < 3.0`` over t = 0..T, no STOP needed;
-- PL = sum of Euclidean steps; SPL = success * d0 / max(d0, PL) with d0 = ``geo(p_0, g)``;
-- nDTW = exp(-DTW(Q, R) / (len(R) * 3.0)), Q = positions with consecutive duplicates dropped, R = the gt
-  ``locations``; SDTW = success * nDTW.
+Every metric is a :class:`Metric` in :data:`METRICS` (:func:`register`); its class cites its definition.
+The per-episode records, the summary means and ``ci95``, the paired differences, the tables and the
+``episodes.parquet`` columns are all driven by that registry, so a metric cannot be missing from one of
+them. Definitions follow habitat-lab v0.1.7 (``habitat/tasks/nav/nav.py``: Success, SPL, DistanceToGoal)
+and VLN-CE (``habitat_extensions/measures.py``: PathLength, OracleSuccess, NDTW, SDTW) over positions
+``p_0 .. p_T`` (``p_0`` the start, one per executed action, STOP included) and geodesic goal distances
+``geo(p_t, g)`` from the simulator (``inf`` where the goal is unreachable).
 
 Q starts at ``p_0``, as in current VLN-CE: its NDTW measure's ``reset_metric`` calls ``update_metric``,
 which records the start position (an early VLN-CE commit's ``reset_metric`` only cleared the list, so Q
@@ -20,19 +18,17 @@ from __future__ import annotations
 
 import math
 from collections.abc import Iterable, Mapping, Sequence
-from typing import Any, Literal
+from typing import Any, ClassVar, Literal
 
 import numba
 import numpy as np
+import pyarrow as pa
 from scipy.spatial.distance import cdist
 
 from solnav.pipeline.errors import PipelineError
 
 SUCCESS_DISTANCE = 3.0
 DtwMethod = Literal["exact", "fastdtw"]
-
-METRIC_KEYS = ("ne", "success", "oracle_success", "spl", "path_length", "ndtw", "sdtw", "steps")
-"""Per-episode metric columns, in the order the tables print them."""
 
 
 def _as_points(points: Sequence[Sequence[float]] | np.ndarray, name: str) -> np.ndarray:
@@ -103,6 +99,207 @@ def ndtw(
     return float(math.exp(-dtw_distance(q, r, method) / (len(r) * success_distance)))
 
 
+class EpisodePath:
+    """One episode as every metric reads it: positions ``p_0..p_T`` (one per executed action, STOP
+    included), their geodesic goal distances, whether STOP was called, the gt ``locations`` (None: no gt
+    file), the success radius, the DTW method and SPL's ``d0``. ``ep[key]`` is metric ``key``'s value,
+    measured once, so a metric may read another (SPL reads success and path length)."""
+
+    def __init__(
+        self,
+        positions: np.ndarray,
+        goal_distances: np.ndarray,
+        stop_called: bool,
+        gt_locations: Sequence[Sequence[float]] | None,
+        success_distance: float,
+        dtw: DtwMethod,
+        d0: float,
+    ) -> None:
+        self.positions, self.goal_distances, self.stop_called = positions, goal_distances, bool(stop_called)
+        self.gt_locations = gt_locations if gt_locations is not None and len(gt_locations) > 0 else None
+        self.success_distance, self.dtw, self.d0 = success_distance, dtw, d0
+        self._values: dict[str, Any] = {}
+
+    def __getitem__(self, key: str) -> Any:
+        if key not in self._values:
+            self._values[key] = METRICS[key].measure(self)
+        return self._values[key]
+
+
+Interval = Literal["wilson", "bootstrap"]
+
+
+class Metric:
+    """One per-episode metric, the one place that says how it is measured, summarised, given a 95%
+    interval, printed and stored. Add one by subclassing, setting the class attributes, implementing
+    :meth:`measure` and decorating the class with :func:`register`: the per-episode records, the summary
+    means and ``ci95``, the paired differences, the metrics table and the ``episodes.parquet`` columns all
+    follow the registry (in registration order, tables in ``table_rank`` / ``paired_rank`` order)."""
+
+    key: ClassVar[str]
+    """The record, summary and parquet column name."""
+    header: ClassVar[str | None] = None
+    """The table column name."""
+    scale: ClassVar[float] = 1.0
+    """Printed value = value * scale (100: a percentage)."""
+    fmt: ClassVar[str] = "{:.2f}"
+    table_rank: ClassVar[int | None] = None
+    """Position in the metrics table (metrics.md, the CLI); None: not printed."""
+    paired_rank: ClassVar[int | None] = None
+    """Position in the paired-difference table; None: not printed there."""
+    interval: ClassVar[Interval | None] = None
+    """``wilson`` for a 0/1 rate, ``bootstrap`` for a real-valued mean; None: no interval and no paired
+    difference."""
+    summarized: ClassVar[bool] = True
+    """Whether the summary has its mean."""
+    arrow_type: ClassVar[pa.DataType] = pa.float64()
+    """The ``episodes.parquet`` column type."""
+
+    def measure(self, ep: EpisodePath) -> float | int | None:
+        """The value of one episode (None: not defined for it)."""
+        raise NotImplementedError
+
+    def summary(self, values: Sequence[Any]) -> dict[str, Any]:
+        """Summary entries over the episodes' values: the plain mean (VLN-CE's aggregation) of the defined
+        ones."""
+        vals = [v for v in values if v is not None]
+        return {self.key: float(np.mean(vals)) if vals else None}
+
+    def ci95(self, values: Sequence[Any], seed: int) -> list[float] | None:
+        """The 95% interval of the summary mean: Wilson for rates, percentile bootstrap otherwise."""
+        if self.interval == "wilson":
+            return wilson(sum(float(v) for v in values), len(values))
+        if self.interval == "bootstrap":
+            return bootstrap_mean(values, seed)
+        return None
+
+
+METRICS: dict[str, Metric] = {}
+"""The registry: metric key -> metric, in registration order (the record and parquet order)."""
+
+
+def register(cls: type[Metric]) -> type[Metric]:
+    """Class decorator: add a metric to :data:`METRICS` (a key registered twice is refused)."""
+    if cls.key in METRICS:
+        raise ValueError(f"metric {cls.key!r} is registered twice")
+    METRICS[cls.key] = cls()
+    return cls
+
+
+@register
+class NavigationError(Metric):
+    """NE = ``geo(p_T, g)``, the geodesic distance from the final position to the goal (habitat-lab
+    DistanceToGoal; VLN-CE, Krantz et al. 2020); ``inf`` where the goal is unreachable. Its summary mean is
+    over the episodes that reach the goal at all, ``unreachable`` counts the others."""
+
+    key, header, table_rank, paired_rank, interval = "ne", "NE", 10, 30, "bootstrap"
+
+    def measure(self, ep: EpisodePath) -> float:
+        return float(ep.goal_distances[-1])
+
+    def summary(self, values: Sequence[Any]) -> dict[str, Any]:
+        ne = np.array(values, dtype=np.float64)
+        finite = np.isfinite(ne)
+        return {
+            "ne": float(ne[finite].mean()) if finite.any() else math.inf,
+            "unreachable": int((~finite).sum()),
+        }
+
+
+@register
+class Success(Metric):
+    """SR: STOP called **and** NE ``<`` the success radius, 3 m (strict; a timeout never succeeds), as
+    habitat-lab's Success and VLN-CE (Krantz et al. 2020)."""
+
+    key, header, scale, fmt, table_rank, paired_rank = "success", "SR", 100.0, "{:.1f}", 30, 10
+    interval = "wilson"
+
+    def measure(self, ep: EpisodePath) -> float:
+        return float(ep.stop_called and ep["ne"] < ep.success_distance)
+
+
+@register
+class OracleSuccess(Metric):
+    """OS: any ``geo(p_t, g) <`` 3 m over t = 0..T, no STOP needed (VLN-CE OracleSuccess)."""
+
+    key, header, scale, fmt, table_rank, paired_rank = "oracle_success", "OS", 100.0, "{:.1f}", 20, 20
+    interval = "wilson"
+
+    def measure(self, ep: EpisodePath) -> float:
+        return float(np.any(ep.goal_distances < ep.success_distance))
+
+
+@register
+class SPL(Metric):
+    """SPL = success * d0 / max(d0, PL) (Anderson et al. 2018, "On Evaluation of Embodied Navigation
+    Agents"; habitat-lab SPL). With d0 and PL both zero (start inside the goal, STOP at once) habitat-lab
+    would divide by zero; a perfect episode scores 1."""
+
+    key, header, scale, fmt, table_rank, paired_rank = "spl", "SPL", 100.0, "{:.1f}", 40, 40
+    interval = "bootstrap"
+
+    def measure(self, ep: EpisodePath) -> float:
+        if not ep["success"]:
+            return 0.0
+        longest = max(ep.d0, ep["path_length"])
+        return float(ep.d0 / longest if longest > 0 else 1.0)
+
+
+@register
+class PathLength(Metric):
+    """PL: the sum of Euclidean steps between consecutive positions (VLN-CE PathLength), in metres."""
+
+    key, header, table_rank, interval = "path_length", "PL", 50, "bootstrap"
+
+    def measure(self, ep: EpisodePath) -> float:
+        return path_length(ep.positions)
+
+
+@register
+class NDTW(Metric):
+    """nDTW = exp(-DTW(Q, R) / (len(R) * 3 m)) (Ilharco et al. 2019, "General Evaluation for Instruction
+    Conditioned Navigation using Dynamic Time Warping"; VLN-CE NDTW): Q the positions with consecutive
+    duplicates dropped, R the gt ``locations``; None without a gt file."""
+
+    key, header, scale, fmt, table_rank, interval = "ndtw", "nDTW", 100.0, "{:.1f}", 60, "bootstrap"
+
+    def measure(self, ep: EpisodePath) -> float | None:
+        if ep.gt_locations is None:
+            return None
+        return ndtw(ep.positions, ep.gt_locations, ep.success_distance, ep.dtw)
+
+
+@register
+class SDTW(Metric):
+    """SDTW = success * nDTW (Ilharco et al. 2019; VLN-CE SDTW); None without a gt file."""
+
+    key, header, scale, fmt, table_rank, interval = "sdtw", "SDTW", 100.0, "{:.1f}", 70, "bootstrap"
+
+    def measure(self, ep: EpisodePath) -> float | None:
+        return None if ep["ndtw"] is None else ep["success"] * ep["ndtw"]
+
+
+@register
+class ShortestPath(Metric):
+    """d0, SPL's shortest-path length: the episode's own ``info.geodesic_distance`` (habitat's, measured on
+    its navmesh) when given, else ``geo(p_0, g)`` from this simulator. Stored per episode, not summarised."""
+
+    key, summarized = "d0", False
+
+    def measure(self, ep: EpisodePath) -> float:
+        return ep.d0
+
+
+@register
+class Steps(Metric):
+    """T, the number of executed actions (STOP counts)."""
+
+    key, header, fmt, table_rank, arrow_type = "steps", "steps", "{:.1f}", 80, pa.int32()
+
+    def measure(self, ep: EpisodePath) -> int:
+        return len(ep.positions) - 1
+
+
 def episode_metrics(
     positions: Sequence[Sequence[float]] | np.ndarray,
     goal_distances: Sequence[float],
@@ -112,64 +309,42 @@ def episode_metrics(
     dtw: DtwMethod = "exact",
     d0: float | None = None,
 ) -> dict[str, Any]:
-    """All metrics of one episode from its positions ``p_0..p_T`` and their geodesic goal distances.
-
-    ``steps`` is T, the number of executed actions (STOP counts). ``ndtw`` / ``sdtw`` are ``None``
-    without gt locations. ``d0``: SPL's shortest-path length; the episode's own
-    ``info.geodesic_distance`` (habitat's, measured on its navmesh) when given, else ``geo(p_0, g)`` from
-    this simulator; ``d0_source`` records which.
-    """
+    """Every registered metric of one episode from its positions ``p_0..p_T`` and their geodesic goal
+    distances, plus ``d0_source``: ``episode`` when ``d0`` (SPL's shortest-path length) is the episode's
+    own ``info.geodesic_distance``, ``simulator`` when it is ``geo(p_0, g)`` from this simulator."""
     pos = _as_points(positions, "positions")
     dist = np.asarray(goal_distances, dtype=np.float64)
     if dist.shape != (len(pos),):
         raise PipelineError(
             f"goal_distances: expected {len(pos)} values (one per position), got {dist.shape}"
         )
-    ne = float(dist[-1])
-    d0_source = "episode" if d0 is not None else "simulator"
-    d0 = float(dist[0]) if d0 is None else float(d0)
-    success = bool(stop_called) and ne < success_distance
-    oracle_success = bool(np.any(dist < success_distance))
-    pl = path_length(pos)
-    # habitat-lab divides by max(d0, PL); with both zero (start inside the goal, STOP at once) it would
-    # divide by zero, and a perfect episode scores 1.
-    spl = (d0 / max(d0, pl) if max(d0, pl) > 0 else 1.0) if success else 0.0
-    out: dict[str, Any] = {
-        "ne": ne,
-        "success": float(success),
-        "oracle_success": float(oracle_success),
-        "spl": float(spl),
-        "path_length": pl,
-        "ndtw": None,
-        "sdtw": None,
-        "steps": len(pos) - 1,
-        "d0": d0,
-        "d0_source": d0_source,
-    }
-    if gt_locations is not None and len(gt_locations) > 0:
-        value = ndtw(pos, gt_locations, success_distance, dtw)
-        out["ndtw"] = value
-        out["sdtw"] = float(success) * value
-    return out
+    source = "episode" if d0 is not None else "simulator"
+    ep = EpisodePath(
+        pos, dist, stop_called, gt_locations, success_distance, dtw, float(dist[0] if d0 is None else d0)
+    )
+    return {**{key: ep[key] for key in METRICS}, "d0_source": source}
+
+
+def unscored_metrics(steps: int) -> dict[str, Any]:
+    """The metrics of an episode without a goal (a test split): only ``steps`` is defined."""
+    return {**{key: None for key in METRICS}, "d0_source": None, "steps": steps}
+
+
+def metric_columns() -> list[tuple[str, pa.DataType]]:
+    """The ``episodes.parquet`` columns of the registered metrics."""
+    return [(m.key, m.arrow_type) for m in METRICS.values()]
 
 
 def summarize(rows: Iterable[Mapping[str, Any]], seed: int = 0) -> dict[str, Any]:
-    """Plain means over episodes (VLN-CE's aggregation). NE is averaged over episodes whose final
-    position reaches the goal at all; ``unreachable`` counts the others (their NE is ``inf``).
-    ``ci95``: 95% intervals of the means (:func:`intervals`)."""
+    """Every summarised metric over the episodes that have one (:meth:`Metric.summary`), and ``ci95``: the
+    95% intervals of the means (:func:`intervals`)."""
     rows = [r for r in rows if r.get("ne") is not None]
     out: dict[str, Any] = {"episodes": len(rows)}
     if not rows:
         return out
-    ne = np.array([r["ne"] for r in rows], dtype=np.float64)
-    finite = np.isfinite(ne)
-    out["ne"] = float(ne[finite].mean()) if finite.any() else math.inf
-    out["unreachable"] = int((~finite).sum())
-    for key in ("success", "oracle_success", "spl", "path_length", "steps"):
-        out[key] = float(np.mean([r[key] for r in rows]))
-    for key in ("ndtw", "sdtw"):
-        vals = [r[key] for r in rows if r.get(key) is not None]
-        out[key] = float(np.mean(vals)) if vals else None
+    for m in METRICS.values():
+        if m.summarized:
+            out.update(m.summary([r.get(m.key) for r in rows]))
     out["ci95"] = intervals(rows, seed)
     return out
 
@@ -177,10 +352,6 @@ def summarize(rows: Iterable[Mapping[str, Any]], seed: int = 0) -> dict[str, Any
 # --- uncertainty -------------------------------------------------------------------------------------
 
 BOOTSTRAP_RESAMPLES = 2000
-RATE_KEYS = ("success", "oracle_success")
-"""Per-episode 0/1 metrics: Wilson score intervals."""
-MEAN_KEYS = ("ne", "spl", "path_length", "ndtw", "sdtw")
-"""Per-episode real-valued metrics: percentile bootstrap intervals of the mean."""
 
 
 def wilson(successes: float, n: int, z: float = 1.96) -> list[float] | None:
@@ -208,26 +379,22 @@ def bootstrap_mean(
 
 
 def intervals(rows: Sequence[Mapping[str, Any]], seed: int = 0) -> dict[str, list[float] | None]:
-    """95% intervals of every summarised metric: Wilson for SR / OS, bootstrap for NE / SPL / PL / nDTW /
-    SDTW (NE over the episodes that reach the goal at all, as its mean)."""
-    out: dict[str, list[float] | None] = {}
-    for key in RATE_KEYS:
-        out[key] = wilson(sum(float(r[key]) for r in rows), len(rows))
-    for key in MEAN_KEYS:
-        out[key] = bootstrap_mean([r.get(key) for r in rows], seed)
-    return out
+    """95% intervals of every metric that has one (:attr:`Metric.interval`): Wilson for SR / OS,
+    bootstrap for NE / SPL / PL / nDTW / SDTW (NE over the episodes that reach the goal at all, as its
+    mean)."""
+    return {m.key: m.ci95([r.get(m.key) for r in rows], seed) for m in METRICS.values() if m.interval}
 
 
 def paired_difference(
     rows: Sequence[Mapping[str, Any]], baseline: Sequence[Mapping[str, Any]], seed: int = 0
 ) -> dict[str, Any]:
-    """Mean difference (policy minus baseline) of each metric over the episodes both evaluated, with a
-    paired bootstrap 95% interval (the same episodes resampled for both), so the two policies' shared
-    episode difficulty cancels out."""
+    """Mean difference (policy minus baseline) of each metric with an interval over the episodes both
+    evaluated, with a paired bootstrap 95% interval (the same episodes resampled for both), so the two
+    policies' shared episode difficulty cancels out."""
     base = {r["episode_id"]: r for r in baseline if r.get("ne") is not None}
     pairs = [(r, base[r["episode_id"]]) for r in rows if r.get("ne") is not None and r["episode_id"] in base]
     out: dict[str, Any] = {"episodes": len(pairs)}
-    for key in (*RATE_KEYS, *MEAN_KEYS):
+    for key in (m.key for m in METRICS.values() if m.interval):
         d = [
             float(a[key]) - float(b[key])
             for a, b in pairs
@@ -239,23 +406,24 @@ def paired_difference(
     return out
 
 
+def _ranked(rank: str) -> list[Metric]:
+    """The metrics a table prints, in its order (``table_rank`` or ``paired_rank``)."""
+    shown = [m for m in METRICS.values() if getattr(m, rank) is not None]
+    return sorted(shown, key=lambda m: getattr(m, rank))
+
+
 def paired_table(paired: Mapping[str, Mapping[str, Mapping[str, Any]]]) -> str:
     """Markdown table of :func:`paired_difference` results: one row per (policy, baseline)."""
-    cols = (
-        ("SR", "success", 100.0),
-        ("OS", "oracle_success", 100.0),
-        ("NE", "ne", 1.0),
-        ("SPL", "spl", 100.0),
-    )
+    cols = _ranked("paired_rank")
     lines = [
-        "| policy | minus | episodes | " + " | ".join(f"d{c} [95% CI]" for c, _, _ in cols) + " |",
+        "| policy | minus | episodes | " + " | ".join(f"d{m.header} [95% CI]" for m in cols) + " |",
         "|---|---|---:|" + "|".join("---:" for _ in cols) + "|",
     ]
     for name, against in paired.items():
         for base, diff in against.items():
             cells = [
-                _with_interval(diff[k]["mean"], diff[k]["ci95"], scale, "{:+.1f}" if scale > 1 else "{:+.2f}")
-                for _, k, scale in cols
+                _with_interval(diff[m.key]["mean"], diff[m.key]["ci95"], m.scale, m.fmt.replace("{:", "{:+"))
+                for m in cols
             ]
             lines.append(f"| {name} | {base} | {diff['episodes']} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
@@ -329,33 +497,22 @@ def behaviour_table(summaries: Mapping[str, Mapping[str, Any]]) -> str:
     return "\n".join(lines) + "\n"
 
 
-_TABLE_COLUMNS = (
-    ("NE", "ne", 1.0, "{:.2f}"),
-    ("OS", "oracle_success", 100.0, "{:.1f}"),
-    ("SR", "success", 100.0, "{:.1f}"),
-    ("SPL", "spl", 100.0, "{:.1f}"),
-    ("PL", "path_length", 1.0, "{:.2f}"),
-    ("nDTW", "ndtw", 100.0, "{:.1f}"),
-    ("SDTW", "sdtw", 100.0, "{:.1f}"),
-    ("steps", "steps", 1.0, "{:.1f}"),
-    ("episodes", "episodes", 1.0, "{:.0f}"),
-)
-
-
 def metrics_rows(
     summaries: Mapping[str, Mapping[str, Any]], intervals: bool = False
 ) -> tuple[list[str], list[tuple[str, list[str]]]]:
-    """Column names and, per policy, its formatted cells: NE / PL in metres, the rates in percent (as
-    papers print); ``-`` where a metric is missing; with ``intervals``, each mean's 95% interval."""
+    """Column names (the metrics by ``table_rank``, then ``episodes``) and, per policy, its formatted
+    cells: NE / PL in metres, the rates in percent (as papers print); ``-`` where a metric is missing;
+    with ``intervals``, each mean's 95% interval."""
+    cols = [(m.header or m.key, m.key, m.scale, m.fmt) for m in _ranked("table_rank")]
+    cols.append(("episodes", "episodes", 1.0, "{:.0f}"))
     rows = []
     for name, s in summaries.items():
         cells = []
-        for _, key, scale, fmt in _TABLE_COLUMNS:
-            v = s.get(key)
+        for _, key, scale, fmt in cols:
             ci = (s.get("ci95") or {}).get(key) if intervals else None
-            cells.append(_with_interval(v, ci, scale, fmt))
+            cells.append(_with_interval(s.get(key), ci, scale, fmt))
         rows.append((name, cells))
-    return [c[0] for c in _TABLE_COLUMNS], rows
+    return [c[0] for c in cols], rows
 
 
 def metrics_table(summaries: Mapping[str, Mapping[str, Any]], intervals: bool = True) -> str:

@@ -34,14 +34,15 @@ import pyarrow as pa
 from solnav.eval.loop import goal_distances, median_timings, run_episode
 from solnav.eval.maps import draw_overview
 from solnav.eval.metrics import (
-    METRIC_KEYS,
     behaviour,
     behaviour_table,
     episode_metrics,
+    metric_columns,
     metrics_table,
     paired_difference,
     paired_table,
     summarize,
+    unscored_metrics,
 )
 from solnav.eval.policies import (
     ABLATIONS,
@@ -325,8 +326,7 @@ def evaluate_episode(task: _Task, tick: Any = None) -> dict[str, Any]:
             resolutions=job.obs.resolutions,
             color_table=_color_table(job.obs.color_rules),
         )
-        metrics: dict[str, Any] = {k: None for k in (*METRIC_KEYS, "d0", "d0_source")}
-        metrics["steps"] = len(trace.actions)
+        metrics = unscored_metrics(len(trace.actions))
         if ep.goals:
             dist = goal_distances(sim, trace.positions, ep.goals[0])
             metrics = episode_metrics(
@@ -469,15 +469,7 @@ _ROW_FIELDS: list[tuple[str, pa.DataType]] = [
     ("language", pa.dictionary(pa.int32(), pa.string())),
     ("policy", pa.dictionary(pa.int32(), pa.string())),
     ("strategy", pa.dictionary(pa.int32(), pa.string())),
-    ("ne", pa.float64()),
-    ("success", pa.float64()),
-    ("oracle_success", pa.float64()),
-    ("spl", pa.float64()),
-    ("path_length", pa.float64()),
-    ("ndtw", pa.float64()),
-    ("sdtw", pa.float64()),
-    ("d0", pa.float64()),
-    ("steps", pa.int32()),
+    *metric_columns(),
     ("stop_called", pa.bool_()),
     ("collisions", pa.int32()),
     ("queries", pa.int32()),
