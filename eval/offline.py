@@ -25,7 +25,7 @@ from solnav.pipeline.corpus import Corpus
 from solnav.pipeline.errors import PipelineError
 from solnav.pipeline.obs.actions import ACTION_NAMES, NUM_ACTIONS
 from solnav.pipeline.obs.prompt import PromptConfig
-from solnav.train.policy import Policy
+from solnav.pipeline.policy.checkpoint import Policy
 
 PromptSource = Literal["auto", "stored", "frames"]
 

@@ -158,7 +158,7 @@ class CheckpointPolicy:
             raise PipelineError(
                 f"eval.checkpoint: {checkpoint}: not found (train first, or point at a train output dir)"
             )
-        from solnav.train.policy import Policy as TrainedPolicy
+        from solnav.pipeline.policy.checkpoint import Policy as TrainedPolicy
 
         self.trained = TrainedPolicy.from_pretrained(checkpoint)
         self.checkpoint = Path(checkpoint)

@@ -888,7 +888,7 @@ def run(
         if paired:
             table += "\n" + paired_table(paired)
         if "checkpoint" in summaries and "reads" in (summaries["checkpoint"].get("offline") or {}):
-            from solnav.train.reads import reading_table
+            from solnav.pipeline.policy.reads import reading_table
 
             table += "\nwhat the checkpoint reads (teacher-forced):\n\n"
             table += reading_table(summaries["checkpoint"]["offline"]["reads"])

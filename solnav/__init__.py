@@ -6,7 +6,7 @@ The public API, importable without loading torch until it is used::
 
 ``Corpus`` opens a converted or augmented output directory (:mod:`solnav.pipeline.corpus`),
 ``ObservationSpec`` is the record of what determines a frame and a prompt (:mod:`solnav.pipeline.spec`),
-``Policy`` loads a ``pipeline run train`` output directory (:mod:`solnav.train.policy`).
+``Policy`` loads a ``pipeline run train`` output directory (:mod:`solnav.pipeline.policy.checkpoint`).
 Subpackages: ``solnav.pipeline`` (the core), ``solnav.stages`` (convert, augment), ``solnav.train``,
 ``solnav.eval``; this package itself holds the commands (CLI, inspect, doctor, predict, benchmarks).
 """
@@ -21,7 +21,7 @@ from solnav.pipeline import __version__
 _EXPORTS = {
     "Corpus": "solnav.pipeline.corpus",
     "ObservationSpec": "solnav.pipeline.spec",
-    "Policy": "solnav.train.policy",
+    "Policy": "solnav.pipeline.policy.checkpoint",
 }
 
 __all__ = ["Corpus", "ObservationSpec", "Policy", "__version__"]

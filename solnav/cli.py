@@ -449,7 +449,7 @@ def predict(
 
     def score() -> dict[str, Any]:
         from solnav.pipeline.corpus import Corpus
-        from solnav.train.policy import Policy
+        from solnav.pipeline.policy.checkpoint import Policy
 
         if limit < 0:
             raise PipelineError(f"--limit: expected >= 0, got {limit}")
@@ -477,7 +477,7 @@ def predict(
     brief["majority_chunk_exact_match"] = base.get("chunk_exact_match")
     brief["spec_mismatches_allowed"] = report["spec_mismatches_allowed"]
     if "reads" in report:
-        from solnav.train.reads import reading_table
+        from solnav.pipeline.policy.reads import reading_table
 
         r = report["reads"]
         brief["reads_samples"] = r["samples"]

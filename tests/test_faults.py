@@ -429,7 +429,7 @@ def test_push_names_a_corrupt_manifest_and_checks_shards_and_repo_id(
 
 
 def test_an_unknown_peft_type_and_a_deleted_spec_are_named(demo_checkpoint: Path, tmp_path: Path) -> None:
-    from solnav.train.policy import Policy
+    from solnav.pipeline.policy.checkpoint import Policy
 
     ck = tmp_path / "ck"
     shutil.copytree(demo_checkpoint, ck)

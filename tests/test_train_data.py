@@ -14,6 +14,7 @@ import pytest
 from solnav.pipeline.corpus import Corpus
 from solnav.pipeline.errors import PipelineError
 from solnav.pipeline.obs.prompt import PromptConfig, action_steps, history_spans
+from solnav.pipeline.policy.model import load_tokenizer, resolve_model_source
 from solnav.train.data import (
     PromptDataset,
     PromptEncoder,
@@ -21,7 +22,6 @@ from solnav.train.data import (
     labels_of,
     load_samples,
 )
-from solnav.train.model import load_tokenizer, resolve_model_source
 
 from train_support import write_corpus
 

@@ -14,12 +14,12 @@ import json
 import pytest
 
 from solnav.pipeline.config import load_stage_config
+from solnav.pipeline.policy.checkpoint import Policy
 from solnav.pipeline.sim.demo import generate
 from solnav.stages.augment import AugmentConfig
 from solnav.stages.augment import run as augment
 from solnav.stages.convert import ConvertConfig
 from solnav.stages.convert import run as convert
-from solnav.train.policy import Policy
 from solnav.train.run import TrainConfig, run
 
 from conftest import DEMO_MANIFEST, demo_overrides

@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from solnav.pipeline.errors import PipelineError
-from solnav.train.model import (
+from solnav.pipeline.policy.model import (
     IGNORE_INDEX,
     ChunkHeads,
     balanced_class_weights,

@@ -79,7 +79,7 @@ def inputs(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
 def _probs(run: Path, corpus: Path) -> np.ndarray:
     """The checkpoint's teacher-forced probabilities on every val_seen sample."""
     from solnav.pipeline.corpus import Corpus
-    from solnav.train.policy import Policy
+    from solnav.pipeline.policy.checkpoint import Policy
 
     reader = Corpus.open(corpus)
     policy = Policy.from_pretrained(run)

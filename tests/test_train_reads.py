@@ -13,8 +13,8 @@ from typer.testing import CliRunner
 from solnav.cli import app
 from solnav.pipeline.corpus import Corpus
 from solnav.pipeline.obs.prompt import PromptConfig
-from solnav.train.policy import Policy
-from solnav.train.reads import donors, reading_table, sample_rows
+from solnav.pipeline.policy.checkpoint import Policy
+from solnav.pipeline.policy.reads import donors, reading_table, sample_rows
 from solnav.train.run import TrainConfig, run
 
 from train_support import write_corpus

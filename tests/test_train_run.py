@@ -14,8 +14,8 @@ from solnav.cli import app
 from solnav.pipeline.config import load_stage_config
 from solnav.pipeline.corpus import Corpus
 from solnav.pipeline.errors import PipelineError
-from solnav.train.metrics import chunk_metrics
-from solnav.train.policy import Policy
+from solnav.pipeline.policy.checkpoint import Policy
+from solnav.pipeline.policy.metrics import chunk_metrics
 from solnav.train.run import TrainConfig, run
 
 from train_support import tiny_bert, write_corpus
@@ -206,7 +206,7 @@ def test_cli_runs_train_with_set_overrides(tmp_path, bert, corpus):
 
 
 def test_head_learning_rate_puts_the_heads_in_their_own_group(tmp_path, bert, corpus):
-    from solnav.train.model import build_policy
+    from solnav.pipeline.policy.model import build_policy
     from solnav.train.run import head_lr_optimizer
 
     model = build_policy(str(bert), pooling="mean", head="mlp")

@@ -2,9 +2,9 @@
 trained under, and a model card that says how it was made and how to load it.
 
 PEFT writes ``adapter_config.json`` with ``base_model_name_or_path`` taken from the wrapped module, which
-for :class:`~solnav.train.model.SolNavPolicy` is nothing; :func:`point_adapter_at_base` records the base
-model's hub id there (and the local path the run used in ``train_config.json``), so PEFT tooling and a
-reader of the directory see which encoder the adapter belongs to.
+for :class:`~solnav.pipeline.policy.model.SolNavPolicy` is nothing; :func:`point_adapter_at_base` records
+the base model's hub id there (and the local path the run used in ``train_config.json``), so PEFT tooling
+and a reader of the directory see which encoder the adapter belongs to.
 """
 
 from __future__ import annotations
@@ -105,7 +105,7 @@ def _selection_text(selection: dict[str, Any]) -> str:
 
 def _reads_text(reads: dict[str, Any] | None) -> str:
     """The reading report of every reported split, or why there is none."""
-    from solnav.train.reads import reading_table
+    from solnav.pipeline.policy.reads import reading_table
 
     if not reads:
         return "Not measured (`train.reads_samples = 0`)."
@@ -125,12 +125,12 @@ def _stock_load(cfg: dict[str, Any], base: dict[str, Any]) -> str:
     """How to load the adapter without this package (PEFT and transformers only)."""
     head = cfg["head"]
     lines = [
-        "Without this package (PEFT onto the policy module of `solnav.train.model`):",
+        "Without this package (PEFT onto the policy module of `solnav.pipeline.policy.model`):",
         "",
         "```python",
         "from peft import PeftModel",
         "from transformers import AutoModel",
-        "from solnav.train.model import ChunkHeads, SolNavPolicy, keep_layers",
+        "from solnav.pipeline.policy.model import ChunkHeads, SolNavPolicy, keep_layers",
         "",
         f"backbone = keep_layers(AutoModel.from_pretrained({(base['hub_id'] or base['source'])!r}), "
         f"{int(cfg.get('encoder_layers', 0))})",

@@ -344,7 +344,7 @@ def data_fingerprints(data: Sequence[Path], out: Path) -> dict[str, str]:
 def model_fingerprints(model: str, out: Path) -> dict[str, str]:
     """sha256 of every file of a local base model, keyed ``model/<file>``: weights changed in place are
     never "already trained"; a hub id has none (the hub's revision names it)."""
-    from solnav.train.model import resolve_model_source
+    from solnav.pipeline.policy.model import resolve_model_source
 
     root = Path(resolve_model_source(model))
     return {portable_name(p, out, {"model": root}): h for p, h in fingerprints(local_files(root)).items()}
@@ -355,8 +355,8 @@ def _preflight(cfg: TrainConfig) -> None:
     machine, the model's tokenizer and config load, the corpora open (schemas at the door)."""
     from transformers import AutoConfig
 
+    from solnav.pipeline.policy.model import load_tokenizer, resolve_model_source
     from solnav.train.data import open_corpora
-    from solnav.train.model import load_tokenizer, resolve_model_source
 
     precision_flags(cfg.precision)
     source = resolve_model_source(cfg.model)
@@ -404,8 +404,9 @@ def _prepare(cfg: TrainConfig, console: Any) -> _Prepared:
     """Every input check (model, corpora, labels, prompts the frames cannot render or that cannot fit)."""
     from transformers import AutoConfig
 
-    from solnav.train.data import PromptDataset, PromptEncoder, load_samples, open_corpora
-    from solnav.train.model import balanced_class_weights, load_tokenizer, resolve_model_source
+    from solnav.pipeline.policy.encoding import PromptEncoder
+    from solnav.pipeline.policy.model import balanced_class_weights, load_tokenizer, resolve_model_source
+    from solnav.train.data import PromptDataset, load_samples, open_corpora
 
     source = resolve_model_source(cfg.model)
     tokenizer = load_tokenizer(source, cfg.pooling)
@@ -565,7 +566,7 @@ def _arguments(cfg: TrainConfig, train_samples: int, progress: bool, precision: 
 
 def _resolved(cfg: TrainConfig, chash: str, prep: _Prepared, spec: Any) -> dict[str, Any]:
     """``train_config.json``: what the checkpoint needs to be loaded and understood elsewhere."""
-    from solnav.train.metrics import majority_classes
+    from solnav.pipeline.policy.metrics import majority_classes
 
     data_prompt = next((c.prompt_config for c in prep.corpora if c.prompt_config is not None), None)
     return {
@@ -604,9 +605,9 @@ def _trainer(cfg: TrainConfig, prep: _Prepared, args: Any, progress: bool, callb
     """The policy (LoRA + heads) and HF Trainer, validating on the selection samples."""
     from transformers import Trainer, TrainerCallback
 
-    from solnav.train.data import ChunkCollator
+    from solnav.pipeline.policy.encoding import ChunkCollator
+    from solnav.pipeline.policy.model import build_policy
     from solnav.train.metrics import trainer_metrics
-    from solnav.train.model import build_policy
 
     model = build_policy(
         prep.source,
@@ -751,7 +752,8 @@ def _score(
     spec: Any,
 ) -> dict[str, Any]:
     """Score the selected model on every validation split; write metrics.json, curves.png, the card."""
-    from solnav.train.metrics import chunk_metrics, plot_curves
+    from solnav.pipeline.policy.metrics import chunk_metrics
+    from solnav.train.metrics import plot_curves
 
     out, labels = Path(cfg.out), prep.train_set.chunks
 
@@ -822,8 +824,8 @@ def _reads(cfg: TrainConfig, prep: _Prepared, trainer: Any) -> dict[str, Any]:
     selection's held-out trajectories)."""
     if not cfg.reads_samples:
         return {}
-    from solnav.train.policy import Policy
-    from solnav.train.reads import reading_report
+    from solnav.pipeline.policy.checkpoint import Policy
+    from solnav.pipeline.policy.reads import reading_report
 
     policy = Policy.from_pretrained(cfg.out, device=str(trainer.args.device))
     held = set(prep.selection.get("held_out") or [])

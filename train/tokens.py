@@ -46,7 +46,7 @@ def qwen_counter() -> Callable[[str], int]:
 
 def hf_counter(model: str) -> Callable[[str], int]:
     """Token count with a ``transformers`` tokenizer (hub id, local dir or ``package:<module>``)."""
-    from solnav.train.model import load_tokenizer, resolve_model_source
+    from solnav.pipeline.policy.model import load_tokenizer, resolve_model_source
 
     tok = load_tokenizer(resolve_model_source(model), "mean")
     return lambda text: len(tok(text, add_special_tokens=False, verbose=False)["input_ids"])

@@ -71,7 +71,7 @@ def bench_latency(checkpoint: Path | None, *, steps: int = 60, seed: int = 0) ->
     if checkpoint is not None:
         if not Path(checkpoint).exists():
             raise PipelineError(f"--checkpoint: {checkpoint}: not found (a train output dir)")
-        from solnav.train.policy import Policy
+        from solnav.pipeline.policy.checkpoint import Policy
 
         predictor = Policy.from_pretrained(Path(checkpoint))
         prompt_cfg = predictor.prompt_config

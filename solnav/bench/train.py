@@ -105,7 +105,7 @@ def _one(spec: dict[str, Any]) -> dict[str, Any]:
     import torch
     from transformers import Qwen3Model
 
-    from solnav.train.model import wrap_policy
+    from solnav.pipeline.policy.model import wrap_policy
     from solnav.train.qwen import qwen3_config
 
     device = torch.device(spec["device"])

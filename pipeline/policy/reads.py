@@ -20,7 +20,7 @@ from solnav.pipeline.errors import PipelineError
 from solnav.pipeline.obs.prompt import PromptInputs, prompt_parts, render_inputs, replace_part
 
 if TYPE_CHECKING:
-    from solnav.train.policy import Policy
+    from solnav.pipeline.policy.checkpoint import Policy
 
 READ_COLUMNS = ["sample_id", "split", "instruction", "step", "actions", "frames_key", "frame_steps"]
 
@@ -75,7 +75,7 @@ def reading_report(
 ) -> dict[str, Any]:
     """Intact and part-replaced step-0 accuracy and chunk exact match of ``policy`` on ``limit`` seeded
     samples of ``split`` (``drop`` = intact minus replaced), with the training labels' majority baseline."""
-    from solnav.train.metrics import chunk_metrics
+    from solnav.pipeline.policy.metrics import chunk_metrics
 
     cfg = policy.prompt_config
     rows = sample_rows(corpus, split, limit, seed, exclude)

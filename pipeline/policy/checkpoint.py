@@ -77,7 +77,7 @@ class Policy:
     """A loaded SOL-Nav policy: ``predict(prompts) -> (chunks int64 (B, 4), probs float32 (B, 4, 4))``."""
 
     def __init__(self, model: Any, tokenizer: Any, root: Path, info: dict[str, Any]) -> None:
-        from solnav.train.data import PromptEncoder
+        from solnav.pipeline.policy.encoding import PromptEncoder
 
         self.model = model
         self.tokenizer = tokenizer
@@ -109,7 +109,7 @@ class Policy:
         to load the encoder from when the recorded source is not available here (a local dir or hub id)."""
         import torch
 
-        from solnav.train.model import load_policy, load_tokenizer, resolve_model_source
+        from solnav.pipeline.policy.model import load_policy, load_tokenizer, resolve_model_source
 
         root = Path(path)
         info = _load_info(root)
@@ -171,7 +171,7 @@ class Policy:
         """(B, 4, 4) float32 raw scores."""
         import torch
 
-        from solnav.train.data import ChunkCollator
+        from solnav.pipeline.policy.encoding import ChunkCollator
 
         if isinstance(prompts, str):
             raise PipelineError("predict: expected a list of prompts, got one string")
@@ -237,9 +237,9 @@ class Policy:
         allow: Sequence[str] = (),
         include_selection: bool = False,
     ) -> dict[str, Any]:
-        """What this policy reads (:func:`solnav.train.reads.reading_report`) on ``limit`` seeded samples
-        of ``split``, without the trajectories that selected it unless ``include_selection``."""
-        from solnav.train.reads import reading_report
+        """What this policy reads (:func:`solnav.pipeline.policy.reads.reading_report`) on ``limit`` seeded
+        samples of ``split``, without the trajectories that selected it unless ``include_selection``."""
+        from solnav.pipeline.policy.reads import reading_report
 
         self.check_corpus(corpus, allow)
         exclude = set() if include_selection else self.selection_keys(split)
@@ -252,7 +252,7 @@ class Policy:
     ) -> dict[str, Any]:
         """Teacher-forced scores of a corpus split: per-head accuracy, chunk exact match, the majority
         baseline of the training labels, per-class recall (``train.metrics.chunk_metrics``)."""
-        from solnav.train.metrics import chunk_metrics
+        from solnav.pipeline.policy.metrics import chunk_metrics
 
         allowed = self.check_corpus(corpus, allow)
         columns = ["sample_id", "split", "instruction", "step", "actions", "frames_key", "frame_steps"]
