@@ -822,24 +822,27 @@ def check_eval_out(out: Path) -> None:
         refuse_foreign(out, [n for n in entries(out) if n not in ours], "eval")
 
 
-def _offline(cfg: EvalConfig, corpus: Path, cp: CheckpointPolicy) -> dict[str, Any]:
-    """The checkpoint's teacher-forced scores on ``eval.offline`` (and its reading report), written to
-    ``checkpoint/offline.json``."""
-    from solnav.eval.offline import offline_scores
+OFFLINE_BATCH = 8
+"""Batch size of the teacher-forced scores (predictions do not depend on it)."""
 
-    scores = offline_scores(
-        cp.trained,
+
+def _offline(cfg: EvalConfig, data: Path, cp: CheckpointPolicy) -> dict[str, Any]:
+    """The checkpoint's teacher-forced scores on ``eval.offline`` (:meth:`Policy.score`, the one offline
+    scorer) and its reading report, written to ``checkpoint/offline.json``."""
+    from solnav.pipeline.corpus import Corpus
+
+    corpus = Corpus.open(data)
+    scores = cp.trained.score(
         corpus,
         cfg.split,
-        prompts=cfg.offline_prompts,
         limit=cfg.offline_limit,
+        batch_size=OFFLINE_BATCH,
         allow=cfg.allow_spec_mismatch,
+        prompts=cfg.offline_prompts,
     )
     if cfg.reads_samples:
-        from solnav.pipeline.corpus import Corpus
-
         scores["reads"] = cp.trained.reads(
-            Corpus.open(corpus), cfg.split, limit=cfg.reads_samples, seed=cfg.seed,
+            corpus, cfg.split, limit=cfg.reads_samples, seed=cfg.seed,
             allow=cfg.allow_spec_mismatch, include_selection=cfg.selection_episodes == "include",
         )  # fmt: skip
     write_json_atomic(cfg.out / "checkpoint" / "offline.json", scores)

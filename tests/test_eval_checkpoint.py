@@ -58,7 +58,7 @@ def test_checkpoint_runs_closed_loop_with_its_prompt_config(
         assert rec["steps"] <= 30 and len(rec["positions"]) == rec["steps"] + 1
     off = s["offline"]
     assert off["samples"] == 40 and 0.0 <= off["step0_accuracy"] <= 1.0
-    assert len(off["head_accuracy"]) == 4 and sum(map(sum, off["confusion"])) == 40
+    assert all(f"step{k}_accuracy" in off for k in range(4)) and sum(map(sum, off["confusion_step0"])) == 40
     assert json.loads((tmp_path / "e" / "checkpoint" / "offline.json").read_text())["samples"] == 40
 
 

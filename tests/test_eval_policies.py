@@ -7,10 +7,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from solnav.eval.offline import accuracy_report
 from solnav.eval.policies import ForwardPolicy, OraclePolicy, RandomPolicy, make_policy
 from solnav.pipeline.episodes import Episode
 from solnav.pipeline.errors import PipelineError
+from solnav.pipeline.policy.metrics import chunk_metrics
 
 
 def episode(eid: str = "1", actions: tuple[int, ...] | None = (3, 3, 1, 3, 0)) -> Episode:
@@ -81,13 +81,14 @@ def test_make_policy_names_problems() -> None:
 def test_offline_accuracy_by_hand() -> None:
     gt = np.array([[3, 3, 1, 0], [1, 3, 0, 0], [0, 0, 0, 0], [3, 2, 2, 3]])
     pred = np.array([[3, 3, 1, 0], [2, 3, 0, 0], [0, 0, 0, 0], [3, 2, 3, 3]])
-    r = accuracy_report(pred, gt, steps=np.array([0, 5, 9, 0]))
+    r = chunk_metrics(pred, gt, steps=np.array([0, 5, 9, 0]))
     assert r["step0_accuracy"] == 0.75
-    assert r["head_accuracy"] == [0.75, 1.0, 0.75, 1.0]
-    assert r["chunk_accuracy"] == 0.5
+    assert [r[f"step{k}_accuracy"] for k in range(4)] == [0.75, 1.0, 0.75, 1.0]
+    assert r["chunk_exact_match"] == 0.5
     assert r["first_step_accuracy"] == 1.0
-    assert r["recall"]["turn_left"] == 0.0 and r["recall"]["move_forward"] == 1.0
-    assert r["recall"]["turn_right"] is None
-    assert r["confusion"][1][2] == 1
+    recall = {name: c["recall"] for name, c in r["per_class_step0"].items()}
+    assert recall["turn_left"] == 0.0 and recall["move_forward"] == 1.0
+    assert r["per_class_step0"]["turn_right"]["support"] == 0  # no gt turn_right: recall undefined
+    assert r["confusion_step0"][1][2] == 1
     with pytest.raises(PipelineError, match="do not match"):
-        accuracy_report(pred[:2], gt, steps=np.zeros(4))
+        chunk_metrics(pred[:2], gt, steps=np.zeros(4))

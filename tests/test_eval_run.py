@@ -257,19 +257,20 @@ def test_cli_runs_eval_from_the_manifest(demo_root: Path, tmp_path: Path) -> Non
 
 @pytest.mark.slow
 def test_offline_prompts_from_frames_equal_the_stored_ones(demo_convert: Path) -> None:
-    from solnav.eval.offline import load_samples
     from solnav.pipeline.corpus import Corpus
+    from solnav.pipeline.policy.checkpoint import corpus_prompts, score_rows
 
     corpus = Corpus.open(demo_convert)
     cfg = PromptConfig()  # the demo manifest's convert prompt
-    stored, gt, steps, ids = load_samples(corpus, DEMO_SPLIT, cfg, "stored", limit=30)
-    rendered, gt2, _, ids2 = load_samples(corpus, DEMO_SPLIT, cfg, "frames", limit=30)
-    assert ids == ids2 and (gt == gt2).all() and len(stored) == 30
+    rows = score_rows(corpus, DEMO_SPLIT, limit=30)
+    stored = corpus_prompts(corpus, rows, cfg, "stored")
+    rendered = corpus_prompts(corpus, rows, cfg, "frames")
+    assert len(stored) == 30
     assert rendered == stored
     other = PromptConfig(style="compact", history=False)
     with pytest.raises(PipelineError, match="field 'prompt'"):
-        load_samples(corpus, DEMO_SPLIT, other, "stored", limit=5)
-    auto, *_ = load_samples(corpus, DEMO_SPLIT, other, "auto", limit=5)
+        corpus_prompts(corpus, rows[:5], other, "stored")
+    auto = corpus_prompts(corpus, rows[:5], other, "auto")
     assert auto[0].startswith("task: ")  # re-rendered in the checkpoint's layout
 
 
@@ -332,8 +333,8 @@ def test_strategies_query_the_policy_as_documented(demo_root: Path) -> None:
 def test_previous_actions_agree_between_eval_train_and_offline(demo_root: Path, demo_convert: Path) -> None:
     """The demo's train prompt (previous actions shown): eval's closed-loop replay, train's rendering
     from the frames shards and offline eval's rendering give the same text at every step."""
-    from solnav.eval.offline import load_samples as offline_samples
     from solnav.pipeline.corpus import Corpus
+    from solnav.pipeline.policy.checkpoint import corpus_prompts, score_rows
     from solnav.pipeline.sim import make_simulator
     from solnav.pipeline.sim.base import resolve_sim
     from solnav.stages.convert import ConvertConfig
@@ -360,8 +361,9 @@ def test_previous_actions_agree_between_eval_train_and_offline(demo_root: Path, 
     texts = {int(ds[i]["step"]): train.text(i) for i in rows}
     assert len(texts) == len(trace.prompts) and "previous actions: none, none, none" in texts[0]
     assert [texts[t] for t in range(len(texts))] == trace.prompts
-    offline, _, _, ids = offline_samples(corpus, split, pcfg, "frames", limit=len(rows) + 200)
-    by_id = dict(zip(ids, offline, strict=True))
+    scored = score_rows(corpus, split, limit=len(rows) + 200)
+    offline = corpus_prompts(corpus, scored, pcfg, "frames")
+    by_id = dict(zip([r["sample_id"] for r in scored], offline, strict=True))
     shared = [i for i in rows if ds[i]["sample_id"] in by_id]
     assert shared
     for i in shared:

@@ -19,7 +19,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 
@@ -33,6 +33,8 @@ from solnav.pipeline.portable import resolve_published
 from solnav.pipeline.spec import SPEC_FILE, ObservationSpec, check_spec
 
 CONFIG_FILE = "train_config.json"
+PromptSource = Literal["auto", "stored", "frames"]
+"""Where scored prompts come from (:func:`corpus_prompts`)."""
 
 
 def _load_info(root: Path) -> dict[str, Any]:
@@ -155,15 +157,11 @@ class Policy:
             hint="pass --allow-mismatch {key} to score it anyway (prompts are then rendered from its frames)",
         )
 
-    def prompts_for(self, corpus: Corpus, rows: Sequence[dict[str, Any]]) -> list[str]:
-        """The texts of corpus rows as this policy reads them (stored prompts when the corpus stores what
-        the policy's config renders, else rendered from the corpus frames)."""
-        cfg = self.prompt_config
-        store = None
-        if not corpus.stored_matches(cfg) or any(r.get("prompt") is None for r in rows):
-            splits = sorted({str(r["frames_key"]).split("/", 1)[0] for r in rows})
-            store = corpus.frames(sorted(cfg.resolutions()), splits)
-        return [corpus.prompt(r, cfg, store) for r in rows]
+    def prompts_for(
+        self, corpus: Corpus, rows: Sequence[dict[str, Any]], source: PromptSource = "auto"
+    ) -> list[str]:
+        """The texts of corpus rows as this policy reads them (:func:`corpus_prompts` with its config)."""
+        return corpus_prompts(corpus, rows, self.prompt_config, source)
 
     # --- prediction ---
 
@@ -211,10 +209,14 @@ class Policy:
         return chunks[0], probs[0]
 
     def predict_rows(
-        self, corpus: Corpus, rows: Sequence[dict[str, Any]], batch_size: int = 16
+        self,
+        corpus: Corpus,
+        rows: Sequence[dict[str, Any]],
+        batch_size: int = 16,
+        prompts: PromptSource = "auto",
     ) -> tuple[np.ndarray, np.ndarray]:
         """Chunks and probabilities for corpus rows (``Corpus.samples``)."""
-        return self.predict(self.prompts_for(corpus, rows), batch_size)
+        return self.predict(self.prompts_for(corpus, rows, prompts), batch_size)
 
     def selection_keys(self, split: str) -> set[str]:
         """The trajectories (``frames_key``) of ``split`` that selected this checkpoint (its
@@ -248,23 +250,27 @@ class Policy:
         )
 
     def score(
-        self, corpus: Corpus, split: str, *, limit: int = 0, batch_size: int = 16, allow: Sequence[str] = ()
+        self,
+        corpus: Corpus,
+        split: str,
+        *,
+        limit: int = 0,
+        batch_size: int = 16,
+        allow: Sequence[str] = (),
+        prompts: PromptSource = "auto",
     ) -> dict[str, Any]:
-        """Teacher-forced scores of a corpus split: per-head accuracy, chunk exact match, the majority
-        baseline of the training labels, per-class recall (``train.metrics.chunk_metrics``)."""
+        """Teacher-forced scores of a corpus split, the one offline scorer (``pipeline score``, eval's
+        offline block): per-step accuracy, chunk exact match, accuracy on the first step of each episode,
+        per-class precision / recall, confusion, the majority baseline of the training labels
+        (:func:`~solnav.pipeline.policy.metrics.chunk_metrics`). ``prompts``: see :func:`corpus_prompts`."""
         from solnav.pipeline.policy.metrics import chunk_metrics
 
         allowed = self.check_corpus(corpus, allow)
-        columns = ["sample_id", "split", "instruction", "step", "actions", "frames_key", "frame_steps"]
-        columns += ["prompt", "prompt_style"]
-        if corpus.has_columns(split, ["noise", "noise_seed"]):
-            columns += ["noise", "noise_seed"]
-        rows = corpus.samples(split, columns, limit)
-        if not rows:
-            raise PipelineError(f"{corpus.root}/samples: split {split!r} has no samples")
-        chunks, _ = self.predict_rows(corpus, rows, batch_size)
+        rows = score_rows(corpus, split, limit)
+        chunks, _ = self.predict_rows(corpus, rows, batch_size, prompts)
         labels = np.asarray([r["actions"] for r in rows], dtype=np.int64)
-        report = chunk_metrics(chunks, labels, self.info.get("majority_classes"))
+        steps = np.asarray([r["step"] for r in rows], dtype=np.int64)
+        report = chunk_metrics(chunks, labels, self.info.get("majority_classes"), steps)
         return {
             "checkpoint": str(self.root),
             "corpus": str(corpus.root),
@@ -272,3 +278,50 @@ class Policy:
             **report,
             "spec_mismatches_allowed": allowed,
         }
+
+
+SCORE_COLUMNS = [
+    "sample_id", "split", "instruction", "step", "actions", "frames_key", "frame_steps", "prompt",
+    "prompt_style",
+]  # fmt: skip
+"""The samples columns the teacher-forced score reads (plus ``noise`` / ``noise_seed`` where recorded)."""
+
+
+def score_rows(corpus: Corpus, split: str, limit: int = 0) -> list[dict[str, Any]]:
+    """The first ``limit`` rows (0: all) of a split with the columns scoring reads; an empty split is
+    refused."""
+    columns = SCORE_COLUMNS + (
+        ["noise", "noise_seed"] if corpus.has_columns(split, ["noise", "noise_seed"]) else []
+    )
+    rows = corpus.samples(split, columns, limit)
+    if not rows:
+        raise PipelineError(f"{corpus.root}/samples: split {split!r} has no samples")
+    return rows
+
+
+def corpus_prompts(
+    corpus: Corpus, rows: Sequence[dict[str, Any]], cfg: PromptConfig, source: PromptSource = "auto"
+) -> list[str]:
+    """The prompt texts of corpus rows for prompt config ``cfg``. ``auto``: the corpus reader's one rule
+    (:meth:`Corpus.prompt`: the stored prompt when the corpus stores what ``cfg`` renders, else rendered
+    from the frames with the row's recorded noise); ``stored``: the stored prompts, refused naming a
+    sample when they are null or not what ``cfg`` renders; ``frames``: always rendered from the frames."""
+    if source == "stored":
+        matches = corpus.stored_matches(cfg)
+        bad = next(
+            (r for r in rows if not matches or r["prompt"] is None or r["prompt_style"] != cfg.style), None
+        )
+        if bad is not None:
+            raise PipelineError(
+                f"{corpus.root}/samples: sample {bad['sample_id']}: field 'prompt' is null or not what the "
+                f"prompt config renders (stored style {bad['prompt_style']!r}, wanted {cfg.style!r}; use "
+                "prompts='frames')"
+            )
+        return [r["prompt"] for r in rows]
+    store = None
+    if source == "frames" or not corpus.stored_matches(cfg) or any(r.get("prompt") is None for r in rows):
+        splits = sorted({str(r["frames_key"]).split("/", 1)[0] for r in rows})
+        store = corpus.frames(sorted(cfg.resolutions()), splits)
+    if source == "frames":
+        return [corpus.render(r, cfg, store) for r in rows]
+    return [corpus.prompt(r, cfg, store) for r in rows]

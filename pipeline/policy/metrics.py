@@ -12,6 +12,7 @@ from typing import Any
 
 import numpy as np
 
+from solnav.pipeline.errors import PipelineError
 from solnav.pipeline.obs.actions import ACTION_NAMES, NUM_ACTIONS
 
 
@@ -43,17 +44,30 @@ def majority_classes(train_labels: np.ndarray) -> list[int]:
     ]
 
 
-def chunk_metrics(pred: np.ndarray, labels: np.ndarray, majority: list[int] | None = None) -> dict[str, Any]:
-    """Per-step accuracy, chunk exact match, per-class precision / recall, confusion, majority baseline."""
+def chunk_metrics(
+    pred: np.ndarray, labels: np.ndarray, majority: list[int] | None = None, steps: np.ndarray | None = None
+) -> dict[str, Any]:
+    """Per-step accuracy, chunk exact match, per-class precision / recall, confusion, majority baseline;
+    with ``steps`` (each sample's step in its episode), ``first_step_accuracy``: step-0 accuracy on the
+    samples at the start of an episode (None without any)."""
     pred, labels = np.asarray(pred), np.asarray(labels)
-    steps = labels.shape[1]
+    if pred.shape != labels.shape or pred.ndim != 2:
+        raise PipelineError(
+            f"scores: predicted chunks {pred.shape} do not match the label chunks {labels.shape}"
+        )
+    width = labels.shape[1]
     out: dict[str, Any] = {"samples": int(labels.shape[0])}
-    for k in range(steps):
+    for k in range(width):
         out[f"step{k}_accuracy"] = (
             round(float((pred[:, k] == labels[:, k]).mean()), 4) if len(labels) else 0.0
         )
     out["mean_step_accuracy"] = round(float((pred == labels).mean()), 4) if len(labels) else 0.0
     out["chunk_exact_match"] = round(float((pred == labels).all(1).mean()), 4) if len(labels) else 0.0
+    if steps is not None:
+        first = np.asarray(steps) == 0
+        out["first_step_accuracy"] = (
+            round(float((pred[first, 0] == labels[first, 0]).mean()), 4) if first.any() else None
+        )
     m0, mall = confusion(pred[:, 0], labels[:, 0]), confusion(pred, labels)
     out["per_class_step0"] = per_class(m0)
     out["per_class_all_steps"] = per_class(mall)
@@ -65,7 +79,7 @@ def chunk_metrics(pred: np.ndarray, labels: np.ndarray, majority: list[int] | No
             "classes": [ACTION_NAMES[c] for c in majority],
             **{
                 f"step{k}_accuracy": round(float((base[:, k] == labels[:, k]).mean()), 4)
-                for k in range(steps)
+                for k in range(width)
             },
             "chunk_exact_match": round(float((base == labels).all(1).mean()), 4),
         }
