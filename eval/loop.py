@@ -25,7 +25,7 @@ from typing import Any, Literal
 
 import numpy as np
 
-from solnav.eval.policies import Policy
+from solnav.eval.agents import Agent
 from solnav.pipeline.episodes import Episode
 from solnav.pipeline.errors import PipelineError
 from solnav.pipeline.obs.actions import Action, to_action
@@ -64,10 +64,91 @@ class EpisodeTrace:
     strategy did not query the policy)."""
 
 
+@dataclass
+class _Observer:
+    """One episode's observations: every step's grids (the prompt's history reads earlier ones) and, when
+    asked, the step's prompt as the agent is shown it."""
+
+    sim: Simulator
+    episode: Episode
+    agent: Agent
+    prompt_cfg: PromptConfig
+    resolutions: Sequence[int]
+    color_table: ColorTable | None
+    record: bool
+    frames: list[Frame] = field(default_factory=list)
+
+    def observe(self, t: int, trace: EpisodeTrace, prompt_needed: bool) -> str | None:
+        """Render step ``t``, extract its grids and (``prompt_needed``) its prompt; timed into ``trace``."""
+        cfg = self.prompt_cfg
+        t0 = time.perf_counter()
+        obs = self.sim.render()
+        t1 = time.perf_counter()
+        self.frames.append(
+            extract_grids(
+                obs.rgb, obs.depth, obs.semantic, obs.semantic_table, self.resolutions, self.color_table
+            )
+        )
+        prompt = None
+        if prompt_needed:
+            inputs = prompt_inputs(
+                [self.frames[s] for s in frame_steps(t, cfg)],
+                self.episode.instruction,
+                cfg,
+                previous_actions(trace.actions, t, cfg),
+            )
+            shown = getattr(self.agent, "observe", None)  # an ablated checkpoint replaces a part
+            prompt = render_inputs(shown(inputs) if shown else inputs, cfg)
+        trace.timings["render"].append(t1 - t0)
+        trace.timings["sop"].append(time.perf_counter() - t1)
+        if self.record:
+            trace.frames.append(self.frames[-1])  # type: ignore[union-attr]
+            trace.prompts.append(prompt)  # type: ignore[union-attr, arg-type]
+        return prompt
+
+
+class _Executor:
+    """Which action a strategy executes at each step, from the chunks predicted so far."""
+
+    def __init__(self, strategy: Strategy) -> None:
+        self.strategy = strategy
+        self.pending: list[int] = []
+        self.previous: list[int] | None = None
+
+    @property
+    def wants_query(self) -> bool:
+        """Whether the agent is asked at this step (``chunk`` asks only once its chunk is used up)."""
+        return self.strategy != "chunk" or not self.pending
+
+    def action(self, chunk: list[int] | None) -> int:
+        """The action of this step, given the chunk predicted at it (None: not asked)."""
+        if self.strategy == "chunk":
+            if chunk is not None:
+                self.pending = list(chunk)
+            return self.pending.pop(0)
+        assert chunk is not None  # first and chain ask every step
+        if self.strategy == "first":
+            return chunk[0]
+        action = chunk[0] if self.previous is None else self.previous[1]
+        self.previous = chunk
+        return action
+
+
+def _query(agent: Agent, t: int, prompt: str | None, trace: EpisodeTrace) -> list[int]:
+    """The agent's chunk for step ``t`` (SOL-Nav ids), timed into ``trace``."""
+    t0 = time.perf_counter()
+    chunk = [int(to_action(a, k)) for k, a in enumerate(agent.predict(t, prompt))]
+    trace.timings["model"].append(time.perf_counter() - t0)
+    trace.queries += 1
+    if len(chunk) < 2:
+        raise PipelineError(f"policy {agent.name}: expected a chunk of 4 actions, got {chunk}")
+    return chunk
+
+
 def run_episode(
     sim: Simulator,
     episode: Episode,
-    policy: Policy,
+    agent: Agent,
     prompt_cfg: PromptConfig,
     *,
     strategy: Strategy = "first",
@@ -76,14 +157,14 @@ def run_episode(
     color_table: ColorTable | None = None,
     record: bool = False,
 ) -> EpisodeTrace:
-    """Drive ``policy`` through ``episode`` in ``sim`` (the episode's scene already open)."""
+    """Drive ``agent`` through ``episode`` in ``sim`` (the episode's scene already open)."""
     if strategy not in STRATEGIES:
         raise PipelineError(f"eval.strategy: expected one of {', '.join(STRATEGIES)}, got {strategy!r}")
     if max_steps < 1:
         raise PipelineError(f"eval.max_steps: expected >= 1, got {max_steps}")
     sim.set_pose(Pose(np.asarray(episode.start_position, dtype=np.float64), float(episode.start_yaw)))
-    observe = policy.needs_prompt or record
-    policy.reset(episode)
+    observe = agent.needs_prompt or record
+    agent.reset(episode)
     pose = sim.get_pose()
     trace = EpisodeTrace(
         positions=[[float(v) for v in pose.position]],
@@ -96,49 +177,12 @@ def run_episode(
         frames=[] if record else None,
         prompts=[] if record else None,
     )
-    frames: list[Frame] = []
-    pending: list[int] = []
-    previous: list[int] | None = None
+    observer = _Observer(sim, episode, agent, prompt_cfg, resolutions, color_table, record)
+    executor = _Executor(strategy)
     for t in range(max_steps):
-        query = strategy != "chunk" or not pending
-        prompt = None
-        if observe:
-            t0 = time.perf_counter()
-            obs = sim.render()
-            t1 = time.perf_counter()
-            frames.append(
-                extract_grids(obs.rgb, obs.depth, obs.semantic, obs.semantic_table, resolutions, color_table)
-            )
-            if query or record:
-                inputs = prompt_inputs(
-                    [frames[s] for s in frame_steps(t, prompt_cfg)],
-                    episode.instruction,
-                    prompt_cfg,
-                    previous_actions(trace.actions, t, prompt_cfg),
-                )
-                shown = getattr(policy, "observe", None)  # an ablated checkpoint replaces a part
-                prompt = render_inputs(shown(inputs) if shown else inputs, prompt_cfg)
-            trace.timings["render"].append(t1 - t0)
-            trace.timings["sop"].append(time.perf_counter() - t1)
-            if record:
-                trace.frames.append(frames[-1])  # type: ignore[union-attr]
-                trace.prompts.append(prompt)  # type: ignore[union-attr, arg-type]
-        if query:
-            t0 = time.perf_counter()
-            chunk = [int(to_action(a, k)) for k, a in enumerate(policy.predict(t, prompt))]
-            trace.timings["model"].append(time.perf_counter() - t0)
-            trace.queries += 1
-            if len(chunk) < 2:
-                raise PipelineError(f"policy {policy.name}: expected a chunk of 4 actions, got {chunk}")
-        if strategy == "first":
-            action = chunk[0]
-        elif strategy == "chunk":
-            if query:
-                pending = list(chunk)
-            action = pending.pop(0)
-        else:
-            action = chunk[0] if previous is None else previous[1]
-            previous = chunk
+        query = executor.wants_query
+        prompt = observer.observe(t, trace, query or record) if observe else None
+        action = executor.action(_query(agent, t, prompt, trace) if query else None)
         trace.actions.append(action)
         if action == Action.STOP:
             trace.stop_called = True

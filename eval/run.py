@@ -31,6 +31,15 @@ from typing import Any, Literal
 import numpy as np
 import pyarrow as pa
 
+from solnav.eval.agents import (
+    ABLATIONS,
+    POLICIES,
+    Agent,
+    CheckpointAgent,
+    make_agent,
+    policy_dir,
+    split_policy_name,
+)
 from solnav.eval.loop import goal_distances, median_timings, run_episode
 from solnav.eval.maps import draw_overview
 from solnav.eval.metrics import (
@@ -43,15 +52,6 @@ from solnav.eval.metrics import (
     paired_table,
     summarize,
     unscored_metrics,
-)
-from solnav.eval.policies import (
-    ABLATIONS,
-    POLICIES,
-    CheckpointPolicy,
-    Policy,
-    make_policy,
-    policy_dir,
-    split_policy_name,
 )
 from solnav.pipeline.config import config_hash, to_dict
 from solnav.pipeline.episodes import Episode, episode_files, read_split
@@ -71,7 +71,7 @@ from solnav.pipeline.shards import (
     write_text_atomic,
 )
 from solnav.pipeline.sim import check_backend
-from solnav.pipeline.sim.base import SimConfig, resolve_sim
+from solnav.pipeline.sim.base import SimConfig, Simulator, resolve_sim
 from solnav.pipeline.sim.scene_io import scene_inputs
 from solnav.pipeline.spec import ObservationSpec, check_spec
 from solnav.pipeline.stage import BatchStage, check_options
@@ -220,7 +220,8 @@ class _Task:
     size = 1
 
 
-def _simulator(sim_cfg: SimConfig, scene_path: Path) -> Any:
+def _open_scene(sim_cfg: SimConfig, scene_path: Path) -> Simulator:
+    """This process's simulator for ``sim_cfg`` (made once) with ``scene_path`` open (loaded once)."""
     from solnav.pipeline.sim import make_simulator
 
     key = config_hash(sim_cfg)
@@ -236,24 +237,20 @@ def _simulator(sim_cfg: SimConfig, scene_path: Path) -> Any:
     return sim
 
 
-def _policy(job: _Job) -> Policy:
-    return _cached_policy(job.cfg, job.policy, job.threads)
-
-
-def _policy_key(cfg: EvalConfig, name: str) -> str:
+def _agent_key(cfg: EvalConfig, name: str) -> str:
     return f"policy:{name}:{cfg.checkpoint}:{cfg.seed}:{cfg.forward_steps}:{cfg.random_probs}:{cfg.split}"
 
 
-def _cached_policy(cfg: EvalConfig, name: str, threads: int = 0) -> Policy:
-    """A policy built once per process (a checkpoint loads its model once), shared by the driver and the
-    inline executor's tasks."""
-    key = _policy_key(cfg, name)
+def _cached_agent(cfg: EvalConfig, name: str, threads: int = 0) -> Agent:
+    """The agent of an ``eval.policies`` entry, built once per process (a checkpoint loads its model
+    once), shared by the driver and the inline executor's tasks."""
+    key = _agent_key(cfg, name)
     if key not in _CACHE:
         if name.startswith("checkpoint") and threads > 0:
             import torch
 
             torch.set_num_threads(threads)
-        _CACHE[key] = make_policy(
+        _CACHE[key] = make_agent(
             name,
             checkpoint=cfg.checkpoint,
             seed=cfg.seed,
@@ -312,14 +309,14 @@ def evaluate_episode(task: _Task, tick: Any = None) -> dict[str, Any]:
         "strategy": cfg.strategy,
     }
     try:
-        sim = _simulator(job.sim, ep.scene_path)
+        sim = _open_scene(job.sim, ep.scene_path)
         if cfg.segment is not None:
             sim = SegmentedSimulator(sim, cached_segmenter(cfg.segment))
-        policy = _policy(job)
+        agent = _cached_agent(job.cfg, job.policy, job.threads)
         trace = run_episode(
             sim,
             ep,
-            policy,
+            agent,
             job.prompt,
             strategy=cfg.strategy,
             max_steps=cfg.max_steps,
@@ -539,9 +536,9 @@ def _input_files(cfg: EvalConfig, policy: str, eps: list[Episode]) -> list[Path]
         files += [donors / "manifest.json"] + shard_files(donors, "samples") + shard_files(donors, "frames")
     if policy.startswith("checkpoint") and cfg.checkpoint is not None:
         files += checkpoint_files(cfg.checkpoint)
-        cp = _CACHE.get(_policy_key(cfg, "checkpoint"))  # loaded by _checkpoint for every variant
-        if isinstance(cp, CheckpointPolicy):  # and the base encoder it loads, when it is a local dir
-            files += local_files(cp.trained.base_source)
+        cp = _CACHE.get(_agent_key(cfg, "checkpoint"))  # loaded by _checkpoint for every variant
+        if isinstance(cp, CheckpointAgent):  # and the base encoder it loads, when it is a local dir
+            files += local_files(cp.policy.base_source)
         if cfg.offline is not None:  # the teacher-forced scores read this corpus's shards
             files += [cfg.offline / "manifest.json"] + shard_files(cfg.offline, "samples")
             files += shard_files(cfg.offline, "frames")
@@ -705,13 +702,13 @@ _OVERRIDE_HINT = (
 )
 
 
-def resolve_observing(cfg: EvalConfig, checkpoint: CheckpointPolicy | None) -> tuple[Observing, PromptConfig]:
+def resolve_observing(cfg: EvalConfig, checkpoint: CheckpointAgent | None) -> tuple[Observing, PromptConfig]:
     """Simulator, grids, colour table and prompt for this eval: what the config names, else the
     checkpoint's observation spec; a named setting that differs from the spec is refused (exit 2, key and
     both values) unless ``eval.allow_spec_mismatch`` lists its key."""
     from solnav.pipeline.obs.colors import load_color_table
 
-    spec = checkpoint.trained.spec if checkpoint is not None else None
+    spec = checkpoint.policy.spec if checkpoint is not None else None
     if cfg.sim is not None:
         sim = resolve_sim(cfg.sim)
     else:
@@ -797,12 +794,12 @@ def _check_donors(cfg: EvalConfig) -> None:
         raise PipelineError(f"eval.donors: {donors} has no samples and frames of split {cfg.split!r}")
 
 
-def _checkpoint(cfg: EvalConfig) -> CheckpointPolicy | None:
+def _checkpoint(cfg: EvalConfig) -> CheckpointAgent | None:
     """The trained policy, loaded once in this process (workers load their own)."""
     if not any(p.startswith("checkpoint") for p in cfg.policies):
         return None
-    cp = _cached_policy(cfg, "checkpoint")
-    assert isinstance(cp, CheckpointPolicy)
+    cp = _cached_agent(cfg, "checkpoint")
+    assert isinstance(cp, CheckpointAgent)
     return cp
 
 
@@ -826,13 +823,13 @@ OFFLINE_BATCH = 8
 """Batch size of the teacher-forced scores (predictions do not depend on it)."""
 
 
-def _offline(cfg: EvalConfig, data: Path, cp: CheckpointPolicy) -> dict[str, Any]:
+def _offline(cfg: EvalConfig, data: Path, cp: CheckpointAgent) -> dict[str, Any]:
     """The checkpoint's teacher-forced scores on ``eval.offline`` (:meth:`Policy.score`, the one offline
     scorer) and its reading report, written to ``checkpoint/offline.json``."""
     from solnav.pipeline.corpus import Corpus
 
     corpus = Corpus.open(data)
-    scores = cp.trained.score(
+    scores = cp.policy.score(
         corpus,
         cfg.split,
         limit=cfg.offline_limit,
@@ -841,7 +838,7 @@ def _offline(cfg: EvalConfig, data: Path, cp: CheckpointPolicy) -> dict[str, Any
         prompts=cfg.offline_prompts,
     )
     if cfg.reads_samples:
-        scores["reads"] = cp.trained.reads(
+        scores["reads"] = cp.policy.reads(
             corpus, cfg.split, limit=cfg.reads_samples, seed=cfg.seed,
             allow=cfg.allow_spec_mismatch, include_selection=cfg.selection_episodes == "include",
         )  # fmt: skip

@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from solnav.eval.policies import ForwardPolicy, OraclePolicy, RandomPolicy, make_policy
+from solnav.eval.agents import ForwardAgent, OracleAgent, RandomAgent, make_agent
 from solnav.pipeline.episodes import Episode
 from solnav.pipeline.errors import PipelineError
 from solnav.pipeline.policy.metrics import chunk_metrics
@@ -38,7 +38,7 @@ def episode(eid: str = "1", actions: tuple[int, ...] | None = (3, 3, 1, 3, 0)) -
 
 
 def test_oracle_chunks_are_the_training_targets() -> None:
-    p = OraclePolicy()
+    p = OracleAgent()
     p.reset(episode())
     assert p.predict(0, None) == [3, 3, 1, 3]
     assert p.predict(3, None) == [3, 0, 0, 0]
@@ -48,12 +48,12 @@ def test_oracle_chunks_are_the_training_targets() -> None:
 
 
 def test_forward_walks_then_stops() -> None:
-    p = ForwardPolicy(steps=2)
+    p = ForwardAgent(steps=2)
     assert [p.predict(t, None)[0] for t in range(4)] == [3, 3, 0, 0]
 
 
 def test_random_is_seeded_per_episode_and_follows_its_distribution() -> None:
-    a, b = RandomPolicy(seed=7), RandomPolicy(seed=7)
+    a, b = RandomAgent(seed=7), RandomAgent(seed=7)
     a.reset(episode("1"))
     first = [a.predict(t, None) for t in range(5)]
     a.reset(episode("2"))
@@ -65,17 +65,17 @@ def test_random_is_seeded_per_episode_and_follows_its_distribution() -> None:
     assert abs(np.mean(draws == 3) - 0.68) < 0.03 and abs(np.mean(draws == 0) - 0.02) < 0.01
 
 
-def test_make_policy_names_problems() -> None:
+def test_make_agent_names_problems() -> None:
     with pytest.raises(PipelineError, match="eval.checkpoint: required"):
-        make_policy("checkpoint", checkpoint=None, seed=0, forward_steps=1, random_probs=(1, 1, 1, 1))
+        make_agent("checkpoint", checkpoint=None, seed=0, forward_steps=1, random_probs=(1, 1, 1, 1))
     with pytest.raises(PipelineError, match="unknown policy"):
-        make_policy("smart", checkpoint=None, seed=0, forward_steps=1, random_probs=(1, 1, 1, 1))
+        make_agent("smart", checkpoint=None, seed=0, forward_steps=1, random_probs=(1, 1, 1, 1))
     with pytest.raises(PipelineError, match="not found"):
-        make_policy(
+        make_agent(
             "checkpoint", checkpoint=Path("/nonexistent/ckpt"), seed=0, forward_steps=1, random_probs=()
         )
     with pytest.raises(PipelineError, match="random_probs"):
-        RandomPolicy(0, (1.0, 2.0))
+        RandomAgent(0, (1.0, 2.0))
 
 
 def test_offline_accuracy_by_hand() -> None:

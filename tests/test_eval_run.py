@@ -12,8 +12,8 @@ import pyarrow.parquet as pq
 import pytest
 
 from solnav.eval import run as eval_run
+from solnav.eval.agents import OracleAgent
 from solnav.eval.loop import run_episode
-from solnav.eval.policies import OraclePolicy
 from solnav.eval.run import EvalConfig
 from solnav.pipeline.config import load_manifest, load_stage_config
 from solnav.pipeline.episodes import read_split
@@ -110,7 +110,7 @@ def test_eval_and_convert_give_identical_grids_and_prompts(demo_root: Path, demo
     sim = make_simulator(resolve_sim(ccfg.sim))
     try:
         sim.open_scene(ep.scene_path)
-        trace = run_episode(sim, ep, OraclePolicy(), ccfg.prompt, resolutions=ccfg.resolutions, record=True)
+        trace = run_episode(sim, ep, OracleAgent(), ccfg.prompt, resolutions=ccfg.resolutions, record=True)
     finally:
         sim.close()
     assert len(trace.prompts) == len(mine) == len(ep.gt_actions)
@@ -307,7 +307,7 @@ def test_process_pool_gives_the_inline_result(
 
 
 def test_strategies_query_the_policy_as_documented(demo_root: Path) -> None:
-    from solnav.eval.policies import ForwardPolicy
+    from solnav.eval.agents import ForwardAgent
     from solnav.pipeline.sim import make_simulator
     from solnav.pipeline.sim.base import SimConfig, resolve_sim
 
@@ -318,9 +318,9 @@ def test_strategies_query_the_policy_as_documented(demo_root: Path) -> None:
     try:
         got = {}
         for strategy in ("first", "chunk", "chain"):
-            tr = run_episode(sim, ep, ForwardPolicy(steps=7), PromptConfig(), strategy=strategy)
+            tr = run_episode(sim, ep, ForwardAgent(steps=7), PromptConfig(), strategy=strategy)
             got[strategy] = (tr.actions, tr.queries, tr.stop_called, len(tr.positions))
-        capped = run_episode(sim, ep, ForwardPolicy(steps=50), PromptConfig(), max_steps=5)
+        capped = run_episode(sim, ep, ForwardAgent(steps=50), PromptConfig(), max_steps=5)
     finally:
         sim.close()
     assert got["first"] == ([3] * 7 + [0], 8, True, 9)
@@ -350,7 +350,7 @@ def test_previous_actions_agree_between_eval_train_and_offline(demo_root: Path, 
     sim = make_simulator(resolve_sim(ccfg.sim))
     try:
         sim.open_scene(ep.scene_path)
-        trace = run_episode(sim, ep, OraclePolicy(), pcfg, resolutions=ccfg.resolutions, record=True)
+        trace = run_episode(sim, ep, OracleAgent(), pcfg, resolutions=ccfg.resolutions, record=True)
     finally:
         sim.close()
     corpus = Corpus.open(demo_convert)

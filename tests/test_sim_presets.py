@@ -70,12 +70,12 @@ def _rxr_checkpoint() -> SimpleNamespace:
     sets = ["convert.episodes='e'", "convert.scenes='s'", "convert.out='o'"]
     convert = load_stage_config(MANIFESTS / "rxr_ce.toml", "convert", ConvertConfig, sets)
     spec = ObservationSpec.from_settings(convert.sim, convert.resolutions, None, convert.prompt)
-    return SimpleNamespace(trained=SimpleNamespace(spec=spec), prompt_config=convert.prompt)
+    return SimpleNamespace(policy=SimpleNamespace(spec=spec), prompt_config=convert.prompt)
 
 
 def test_the_rxr_eval_table_turns_15_degrees_as_its_corpus_was_derived():
     cp = _rxr_checkpoint()
-    assert cp.trained.spec.actions.turn_deg == 15.0
+    assert cp.policy.spec.actions.turn_deg == 15.0
     doc = load_manifest(MANIFESTS / "rxr_ce.toml")
     shipped = load_stage_config(doc, "eval", EvalConfig)
     for checkpoint in (cp, None):  # with the checkpoint, and for the baselines alone

@@ -296,16 +296,16 @@ def test_rederived_actions_reach_the_goal_on_the_other_floor(stair_trajectory) -
 
 
 def test_oracle_eval_succeeds_across_floors(stair_trajectory) -> None:
+    from solnav.eval.agents import OracleAgent
     from solnav.eval.loop import goal_distances, run_episode
     from solnav.eval.metrics import episode_metrics
-    from solnav.eval.policies import OraclePolicy
     from solnav.pipeline.obs.prompt import PromptConfig
 
     cfg, traj = stair_trajectory
     ep = traj.episodes[0]
     sim = MeshSimulator(cfg.sim)
     sim.open_scene(ep.scene_path)
-    trace = run_episode(sim, ep, OraclePolicy(), PromptConfig())
+    trace = run_episode(sim, ep, OracleAgent(), PromptConfig())
     goal = ep.goals[0]
     dist = goal_distances(sim, trace.positions, goal)
     m = episode_metrics(trace.positions, dist, trace.stop_called, ep.gt_locations)

@@ -18,8 +18,8 @@ from typing import Any
 
 import numpy as np
 
+from solnav.eval.agents import OracleAgent
 from solnav.eval.loop import run_episode
-from solnav.eval.policies import OraclePolicy
 from solnav.pipeline.episodes import Episode, read_split
 from solnav.pipeline.errors import PipelineError
 from solnav.pipeline.obs.prompt import PromptConfig
@@ -87,7 +87,7 @@ def bench_latency(checkpoint: Path | None, *, steps: int = 60, seed: int = 0) ->
             sim = make_simulator(sim_cfg)
             try:
                 sim.open_scene(ep.scene_path)
-                trace = run_episode(sim, ep, OraclePolicy(), prompt_cfg, max_steps=min(steps, n), record=True)
+                trace = run_episode(sim, ep, OracleAgent(), prompt_cfg, max_steps=min(steps, n), record=True)
             finally:
                 sim.close()
             cam = sim_cfg.camera

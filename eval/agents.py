@@ -1,6 +1,8 @@
-"""Policies the closed loop can drive: a trained checkpoint and four reference baselines.
+"""Agents the closed loop drives, one per ``eval.policies`` entry: a trained checkpoint (the
+:class:`~solnav.pipeline.policy.checkpoint.Policy` it loads, with its closed-loop ablations) and four
+reference baselines.
 
-Every policy answers a 4-action chunk (SOL-Nav ids) per query; the execution strategy in
+Every agent answers a 4-action chunk (SOL-Nav ids) per query; the execution strategy in
 :mod:`eval.loop` decides which of those actions run. ``oracle`` replays the gt actions so that, under
 every strategy, the executed sequence is exactly the gt one: it checks the harness (simulator, metrics,
 strategies), not a model.
@@ -50,7 +52,10 @@ FORWARD_STEPS = 37
 ``forward`` keeps the start heading, so it is deterministic."""
 
 
-class Policy(Protocol):
+class Agent(Protocol):
+    """What the closed loop drives (:func:`solnav.eval.loop.run_episode`): an episode's reset, then one
+    chunk per query."""
+
     name: str
     needs_prompt: bool
     """Whether :meth:`predict` reads the prompt (the loop skips rendering for policies that do not)."""
@@ -61,7 +66,7 @@ class Policy(Protocol):
         """The chunk for step ``t`` (4 SOL-Nav ids)."""
 
 
-class OraclePolicy:
+class OracleAgent:
     """Replays the episode's gt actions: the chunk at step t is ``gt[t:t+4]`` stop-padded."""
 
     name = "oracle"
@@ -83,7 +88,7 @@ class OraclePolicy:
         return action_chunk(self._actions, t)
 
 
-class RandomPolicy:
+class RandomAgent:
     """Samples each action from a fixed distribution; seeded per episode so that the result of an
     episode does not depend on which worker ran it or in which order (resume gives the same summary)."""
 
@@ -107,7 +112,7 @@ class RandomPolicy:
         return [int(a) for a in self._rng.choice(NUM_ACTIONS, size=CHUNK_SIZE, p=self._p)]
 
 
-class ForwardPolicy:
+class ForwardAgent:
     """Moves forward ``steps`` times, then stops."""
 
     name = "forward"
@@ -125,7 +130,7 @@ class ForwardPolicy:
         return action_chunk(self._seq, min(t, len(self._seq) - 1))
 
 
-class StopPolicy:
+class StopAgent:
     """Calls STOP at once: the baseline a policy that stays put scores, so a checkpoint's NE is judged
     against not moving at all (random and forward walk away and flatter anything)."""
 
@@ -139,7 +144,7 @@ class StopPolicy:
         return [int(Action.STOP)] * CHUNK_SIZE
 
 
-class CheckpointPolicy:
+class CheckpointAgent:
     """A trained model (a train output dir), queried with the prompt of the current step; with an
     ``ablation``, the grids of every prompt are replaced first (:data:`ABLATIONS`)."""
 
@@ -158,9 +163,10 @@ class CheckpointPolicy:
             raise PipelineError(
                 f"eval.checkpoint: {checkpoint}: not found (train first, or point at a train output dir)"
             )
-        from solnav.pipeline.policy.checkpoint import Policy as TrainedPolicy
+        from solnav.pipeline.policy.checkpoint import Policy
 
-        self.trained = TrainedPolicy.from_pretrained(checkpoint)
+        self.policy = Policy.from_pretrained(checkpoint)
+        """The loaded checkpoint."""
         self.checkpoint = Path(checkpoint)
         self.ablation = ablation
         self.name = f"checkpoint:{ablation}" if ablation else "checkpoint"
@@ -169,11 +175,11 @@ class CheckpointPolicy:
         self._trajectory = ""
         self._donors: Any = None
         if ablation == "grids_swapped":
-            self._donors = _Donors(donors, split, self.trained.prompt_config)
+            self._donors = _Donors(donors, split, self.policy.prompt_config)
 
     @property
     def prompt_config(self) -> PromptConfig:
-        return self.trained.prompt_config
+        return self.policy.prompt_config
 
     def reset(self, episode: Episode) -> None:
         self._rng = np.random.default_rng([self._seed, zlib.crc32(episode.episode_id.encode())])
@@ -191,7 +197,7 @@ class CheckpointPolicy:
     def predict(self, t: int, prompt: str | None) -> list[int]:
         if prompt is None:
             raise PipelineError("checkpoint policy: no prompt rendered for this step")
-        chunks, _ = self.trained.predict([prompt])
+        chunks, _ = self.policy.predict([prompt])
         return [int(a) for a in np.asarray(chunks)[0]]
 
 
@@ -223,7 +229,7 @@ class _Donors:
         return self.corpus.inputs(row, self.cfg, self.store, noise=False)
 
 
-def make_policy(
+def make_agent(
     name: str,
     *,
     checkpoint: Path | None,
@@ -232,17 +238,17 @@ def make_policy(
     random_probs: tuple[float, ...],
     donors: Path | None = None,
     split: str = "",
-) -> Policy:
-    """Build a policy by name (``eval.policies`` entries)."""
+) -> Agent:
+    """Build the agent of an ``eval.policies`` entry."""
     base, ablation = split_policy_name(name)
     if base == "oracle":
-        return OraclePolicy()
+        return OracleAgent()
     if base == "random":
-        return RandomPolicy(seed, random_probs)
+        return RandomAgent(seed, random_probs)
     if base == "forward":
-        return ForwardPolicy(forward_steps)
+        return ForwardAgent(forward_steps)
     if base == "stop":
-        return StopPolicy()
+        return StopAgent()
     if checkpoint is None:
         raise PipelineError(f"eval.checkpoint: required for policy {name!r} (a train output dir)")
-    return CheckpointPolicy(checkpoint, ablation, donors, split, seed)
+    return CheckpointAgent(checkpoint, ablation, donors, split, seed)
