@@ -128,7 +128,8 @@ def test_killed_eval_resumes_with_the_same_summary(
     demo_root: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, baseline_eval: dict[str, Any]
 ) -> None:
     cfg = eval_cfg(demo_root, tmp_path / "e", 'eval.policies=["random"]')
-    real = eval_run.evaluate_episode
+    from solnav.eval.worker import evaluate_episode as real
+
     calls = {"n": 0}
 
     def dies_on_third(task: Any, tick: Any = None) -> dict[str, Any]:
@@ -372,7 +373,7 @@ def test_previous_actions_agree_between_eval_train_and_offline(demo_root: Path, 
 
 def test_the_summary_says_what_each_policy_does(demo_root: Path, tmp_path: Path) -> None:
     """The stop baseline, behaviour counts per policy, the overview figure and the max_steps warning."""
-    from solnav.eval.metrics import longest_run
+    from solnav.eval.behaviour import longest_run
 
     cfg = eval_cfg(demo_root, tmp_path / "e", 'eval.policies=["oracle", "stop", "forward"]', "eval.limit=3")
     res = eval_run.run(cfg, progress=False)

@@ -302,7 +302,8 @@ def test_train_is_never_already_trained_on_an_edited_shard(demo_convert: Path, t
 def test_eval_identity_covers_the_whole_checkpoint_and_the_offline_corpus(
     demo_root: Path, demo_convert: Path, tmp_path: Path
 ) -> None:
-    from solnav.eval.run import EvalConfig, _input_files
+    from solnav.eval.config import EvalConfig
+    from solnav.eval.policy_eval import _input_files
 
     ck = tmp_path / "ck"
     (ck / "tokenizer").mkdir(parents=True)
