@@ -12,8 +12,8 @@ import pyarrow.parquet as pq
 import pytest
 
 from solnav.eval import run as eval_run
+from solnav.eval.agents import OracleAgent
 from solnav.eval.loop import run_episode
-from solnav.eval.policies import OraclePolicy
 from solnav.eval.run import EvalConfig
 from solnav.pipeline.config import load_manifest, load_stage_config
 from solnav.pipeline.episodes import read_split
@@ -110,7 +110,7 @@ def test_eval_and_convert_give_identical_grids_and_prompts(demo_root: Path, demo
     sim = make_simulator(resolve_sim(ccfg.sim))
     try:
         sim.open_scene(ep.scene_path)
-        trace = run_episode(sim, ep, OraclePolicy(), ccfg.prompt, resolutions=ccfg.resolutions, record=True)
+        trace = run_episode(sim, ep, OracleAgent(), ccfg.prompt, resolutions=ccfg.resolutions, record=True)
     finally:
         sim.close()
     assert len(trace.prompts) == len(mine) == len(ep.gt_actions)
@@ -128,7 +128,8 @@ def test_killed_eval_resumes_with_the_same_summary(
     demo_root: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, baseline_eval: dict[str, Any]
 ) -> None:
     cfg = eval_cfg(demo_root, tmp_path / "e", 'eval.policies=["random"]')
-    real = eval_run.evaluate_episode
+    from solnav.eval.worker import evaluate_episode as real
+
     calls = {"n": 0}
 
     def dies_on_third(task: Any, tick: Any = None) -> dict[str, Any]:
@@ -257,19 +258,20 @@ def test_cli_runs_eval_from_the_manifest(demo_root: Path, tmp_path: Path) -> Non
 
 @pytest.mark.slow
 def test_offline_prompts_from_frames_equal_the_stored_ones(demo_convert: Path) -> None:
-    from solnav.eval.offline import load_samples
     from solnav.pipeline.corpus import Corpus
+    from solnav.pipeline.policy.checkpoint import corpus_prompts, score_rows
 
     corpus = Corpus.open(demo_convert)
     cfg = PromptConfig()  # the demo manifest's convert prompt
-    stored, gt, steps, ids = load_samples(corpus, DEMO_SPLIT, cfg, "stored", limit=30)
-    rendered, gt2, _, ids2 = load_samples(corpus, DEMO_SPLIT, cfg, "frames", limit=30)
-    assert ids == ids2 and (gt == gt2).all() and len(stored) == 30
+    rows = score_rows(corpus, DEMO_SPLIT, limit=30)
+    stored = corpus_prompts(corpus, rows, cfg, "stored")
+    rendered = corpus_prompts(corpus, rows, cfg, "frames")
+    assert len(stored) == 30
     assert rendered == stored
     other = PromptConfig(style="compact", history=False)
     with pytest.raises(PipelineError, match="field 'prompt'"):
-        load_samples(corpus, DEMO_SPLIT, other, "stored", limit=5)
-    auto, *_ = load_samples(corpus, DEMO_SPLIT, other, "auto", limit=5)
+        corpus_prompts(corpus, rows[:5], other, "stored")
+    auto = corpus_prompts(corpus, rows[:5], other, "auto")
     assert auto[0].startswith("task: ")  # re-rendered in the checkpoint's layout
 
 
@@ -306,7 +308,7 @@ def test_process_pool_gives_the_inline_result(
 
 
 def test_strategies_query_the_policy_as_documented(demo_root: Path) -> None:
-    from solnav.eval.policies import ForwardPolicy
+    from solnav.eval.agents import ForwardAgent
     from solnav.pipeline.sim import make_simulator
     from solnav.pipeline.sim.base import SimConfig, resolve_sim
 
@@ -317,9 +319,9 @@ def test_strategies_query_the_policy_as_documented(demo_root: Path) -> None:
     try:
         got = {}
         for strategy in ("first", "chunk", "chain"):
-            tr = run_episode(sim, ep, ForwardPolicy(steps=7), PromptConfig(), strategy=strategy)
+            tr = run_episode(sim, ep, ForwardAgent(steps=7), PromptConfig(), strategy=strategy)
             got[strategy] = (tr.actions, tr.queries, tr.stop_called, len(tr.positions))
-        capped = run_episode(sim, ep, ForwardPolicy(steps=50), PromptConfig(), max_steps=5)
+        capped = run_episode(sim, ep, ForwardAgent(steps=50), PromptConfig(), max_steps=5)
     finally:
         sim.close()
     assert got["first"] == ([3] * 7 + [0], 8, True, 9)
@@ -332,8 +334,8 @@ def test_strategies_query_the_policy_as_documented(demo_root: Path) -> None:
 def test_previous_actions_agree_between_eval_train_and_offline(demo_root: Path, demo_convert: Path) -> None:
     """The demo's train prompt (previous actions shown): eval's closed-loop replay, train's rendering
     from the frames shards and offline eval's rendering give the same text at every step."""
-    from solnav.eval.offline import load_samples as offline_samples
     from solnav.pipeline.corpus import Corpus
+    from solnav.pipeline.policy.checkpoint import corpus_prompts, score_rows
     from solnav.pipeline.sim import make_simulator
     from solnav.pipeline.sim.base import resolve_sim
     from solnav.stages.convert import ConvertConfig
@@ -349,7 +351,7 @@ def test_previous_actions_agree_between_eval_train_and_offline(demo_root: Path, 
     sim = make_simulator(resolve_sim(ccfg.sim))
     try:
         sim.open_scene(ep.scene_path)
-        trace = run_episode(sim, ep, OraclePolicy(), pcfg, resolutions=ccfg.resolutions, record=True)
+        trace = run_episode(sim, ep, OracleAgent(), pcfg, resolutions=ccfg.resolutions, record=True)
     finally:
         sim.close()
     corpus = Corpus.open(demo_convert)
@@ -360,8 +362,9 @@ def test_previous_actions_agree_between_eval_train_and_offline(demo_root: Path, 
     texts = {int(ds[i]["step"]): train.text(i) for i in rows}
     assert len(texts) == len(trace.prompts) and "previous actions: none, none, none" in texts[0]
     assert [texts[t] for t in range(len(texts))] == trace.prompts
-    offline, _, _, ids = offline_samples(corpus, split, pcfg, "frames", limit=len(rows) + 200)
-    by_id = dict(zip(ids, offline, strict=True))
+    scored = score_rows(corpus, split, limit=len(rows) + 200)
+    offline = corpus_prompts(corpus, scored, pcfg, "frames")
+    by_id = dict(zip([r["sample_id"] for r in scored], offline, strict=True))
     shared = [i for i in rows if ds[i]["sample_id"] in by_id]
     assert shared
     for i in shared:
@@ -370,7 +373,7 @@ def test_previous_actions_agree_between_eval_train_and_offline(demo_root: Path, 
 
 def test_the_summary_says_what_each_policy_does(demo_root: Path, tmp_path: Path) -> None:
     """The stop baseline, behaviour counts per policy, the overview figure and the max_steps warning."""
-    from solnav.eval.metrics import longest_run
+    from solnav.eval.behaviour import longest_run
 
     cfg = eval_cfg(demo_root, tmp_path / "e", 'eval.policies=["oracle", "stop", "forward"]', "eval.limit=3")
     res = eval_run.run(cfg, progress=False)

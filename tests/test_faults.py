@@ -308,7 +308,8 @@ def test_train_is_never_already_trained_on_an_edited_shard(demo_convert: Path, t
 def test_eval_identity_covers_the_whole_checkpoint_and_the_offline_corpus(
     demo_root: Path, demo_convert: Path, tmp_path: Path
 ) -> None:
-    from solnav.eval.run import EvalConfig, _input_files
+    from solnav.eval.config import EvalConfig
+    from solnav.eval.policy_eval import _input_files
 
     ck = tmp_path / "ck"
     (ck / "tokenizer").mkdir(parents=True)
@@ -435,7 +436,7 @@ def test_push_names_a_corrupt_manifest_and_checks_shards_and_repo_id(
 
 
 def test_an_unknown_peft_type_and_a_deleted_spec_are_named(demo_checkpoint: Path, tmp_path: Path) -> None:
-    from solnav.train.policy import Policy
+    from solnav.pipeline.policy.checkpoint import Policy
 
     ck = tmp_path / "ck"
     shutil.copytree(demo_checkpoint, ck)

@@ -10,9 +10,9 @@ ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = ("pipeline", "stages", "train", "eval", "solnav")
 """Top-level folders of the ``solnav`` import name (``solnav/`` holds the commands and the public API)."""
 
-ALLOWED_SIDEWAYS: set[tuple[str, str]] = {("eval", "train")}
-"""Known sideways edges between stages, each a debt to pay (eval's checkpoint adapter loads train's
-policy until the policy API moves into the core)."""
+ALLOWED_SIDEWAYS: set[tuple[str, str]] = set()
+"""Known sideways edges between stages (none: the policy API both train and eval use is in the core,
+``pipeline/policy/``)."""
 
 
 def _module(path: Path) -> str:

@@ -61,7 +61,7 @@ def data_fingerprints(data: Sequence[Path], out: Path) -> dict[str, str]:
 def model_fingerprints(model: str, out: Path) -> dict[str, str]:
     """sha256 of every file of a local base model, keyed ``model/<file>``: weights changed in place are
     never "already trained"; a hub id has none (the hub's revision names it)."""
-    from solnav.train.model import resolve_model_source
+    from solnav.pipeline.policy.model import resolve_model_source
 
     root = Path(resolve_model_source(model))
     return {portable_name(p, out, {"model": root}): h for p, h in fingerprints(local_files(root)).items()}

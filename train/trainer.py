@@ -122,9 +122,9 @@ def build_trainer(cfg: TrainConfig, prep: _Prepared, args: Any, progress: bool, 
     """The policy (LoRA + heads) and HF Trainer, validating on the selection samples."""
     from transformers import Trainer, TrainerCallback
 
-    from solnav.train.data import ChunkCollator
+    from solnav.pipeline.policy.encoding import ChunkCollator
+    from solnav.pipeline.policy.model import build_policy
     from solnav.train.metrics import trainer_metrics
-    from solnav.train.model import build_policy
 
     model = build_policy(
         prep.source,
