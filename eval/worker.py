@@ -23,8 +23,8 @@ from solnav.pipeline.shards import write_json_atomic
 from solnav.pipeline.sim.base import SimConfig, Simulator
 
 _CACHE: dict[str, Any] = {}
-"""Per process: the open simulator (and scene) and the built policies, reused across tasks so a worker
-loads each scene and each model once."""
+"""Per process: the open simulator (and scene), the built agents and the colour table, reused across
+tasks so a worker loads each scene and each model once."""
 
 
 @dataclass(frozen=True)
@@ -44,6 +44,8 @@ class Job:
 
 @dataclass(frozen=True)
 class Task:
+    """One episode of one policy (the stage's unit), and whether to draw its map."""
+
     job: Job
     episode: Episode
     draw_map: bool
