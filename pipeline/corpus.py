@@ -56,6 +56,7 @@ from solnav.pipeline.obs.prompt import (
 from solnav.pipeline.shards import (
     SAMPLES_SCHEMA,
     SCHEMA_VERSION,
+    TMP_MARK,
     ShardInfo,
     ShardWriter,
     WriterOptions,
@@ -360,12 +361,6 @@ def shard_path(kind: str, split: str, index: int, count: int) -> str:
     return f"{kind}/{shard_name(split, index, count)}"
 
 
-def write_manifest(out_dir: Path, manifest: dict[str, Any]) -> Path:
-    p = Path(out_dir) / MANIFEST
-    write_json_atomic(p, {"schema_version": SCHEMA_VERSION, **manifest})
-    return p
-
-
 def load_manifest_json(out_dir: Path) -> dict[str, Any]:
     p = Path(out_dir) / MANIFEST
     if not p.is_file():
@@ -408,7 +403,7 @@ class CorpusWriter:
         """Pass a shard through unchanged: a hard link where the filesystem allows, else a copy; atomic."""
         dest = self.out / rel
         dest.parent.mkdir(parents=True, exist_ok=True)
-        tmp = dest.with_name(f".{dest.name}.tmp-{os.getpid()}")
+        tmp = dest.with_name(f".{dest.name}{TMP_MARK}{os.getpid()}")  # what remove_temporaries finds
         tmp.unlink(missing_ok=True)
         try:
             os.link(source, tmp)
@@ -469,7 +464,7 @@ def publish(out: Path, manifest: dict[str, Any], card: Callable[[dict[str, Any]]
     in between leaves no manifest, and its rerun writes both). Returns the manifest as published."""
     manifest = {"schema_version": SCHEMA_VERSION, **manifest}
     write_text_atomic(Path(out) / CARD, card(manifest))
-    write_manifest(out, manifest)
+    write_json_atomic(Path(out) / MANIFEST, manifest)
     return manifest
 
 

@@ -372,7 +372,7 @@ class ConvertStage(CorpusStage):
         records = unit_records(self.out, [t.shard_id for t in plan], self.job_hash, STAGE)
         manifest = manifest_core(self, records, observation_spec(cfg))
         manifest.update(manifest_accounting(cfg, records, self.skipped, self.notes))
-        manifest = public({"schema_version": SCHEMA_VERSION, **manifest}, self.out, self.roots)
+        manifest = public(manifest, self.out, self.roots)  # publish adds the schema version
         splits = sorted({t.split for t in plan}, key=cfg.splits.index)
         manifest = publish(self.out, manifest, lambda m: corpus_card(cfg, self.out, splits, m))
         new_frames = sum(r["frames"] for r in results)
