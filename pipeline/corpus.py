@@ -403,7 +403,7 @@ class CorpusWriter:
         """Pass a shard through unchanged: a hard link where the filesystem allows, else a copy; atomic."""
         dest = self.out / rel
         dest.parent.mkdir(parents=True, exist_ok=True)
-        tmp = dest.with_name(f".{dest.name}{TMP_MARK}{os.getpid()}")  # what remove_temporaries finds
+        tmp = dest.with_name(f".{dest.name}{TMP_MARK}{os.getpid()}")
         tmp.unlink(missing_ok=True)
         try:
             os.link(source, tmp)
