@@ -5,13 +5,8 @@ render mode -> :func:`pipeline.obs.grids.extract_grids` -> :func:`pipeline.obs.p
 the frames :func:`pipeline.obs.prompt.frame_steps` names), so the prompt at step t of a pose sequence is
 the text training saw at step t of the same poses.
 
-Strategies (``chunk`` = the 4 actions predicted from the observation at step t, ``A_t``):
-
-- ``first``: replan every step, execute ``A_t[0]``;
-- ``chunk``: execute all of ``A_t`` (up to a STOP), then predict again;
-- ``chain``: the paper's look-ahead chaining (supplement, "Action Chaining"): step 0 executes ``A_0[0]``,
-  step t >= 1 executes ``A_{t-1}[1]``, the second action of the chunk predicted from the previous
-  observation; the model still runs on every observation.
+Strategies (``first``, ``chunk``, ``chain``: which action of the predicted chunks runs) are
+:mod:`solnav.pipeline.policy.strategy`'s, shared with DAgger's collection.
 
 An episode ends at STOP (counted as a step) or after ``max_steps`` actions (a timeout, never a success).
 """
@@ -21,7 +16,7 @@ from __future__ import annotations
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Any, Literal
+from typing import Any
 
 import numpy as np
 
@@ -38,10 +33,8 @@ from solnav.pipeline.obs.prompt import (
     prompt_inputs,
     render_inputs,
 )
+from solnav.pipeline.policy.strategy import STRATEGIES, ChunkExecutor, Strategy
 from solnav.pipeline.sim.base import Pose, Simulator
-
-Strategy = Literal["first", "chunk", "chain"]
-STRATEGIES = ("first", "chunk", "chain")
 
 
 @dataclass
@@ -107,33 +100,6 @@ class _Observer:
         return prompt
 
 
-class _Executor:
-    """Which action a strategy executes at each step, from the chunks predicted so far."""
-
-    def __init__(self, strategy: Strategy) -> None:
-        self.strategy = strategy
-        self.pending: list[int] = []
-        self.previous: list[int] | None = None
-
-    @property
-    def wants_query(self) -> bool:
-        """Whether the agent is asked at this step (``chunk`` asks only once its chunk is used up)."""
-        return self.strategy != "chunk" or not self.pending
-
-    def action(self, chunk: list[int] | None) -> int:
-        """The action of this step, given the chunk predicted at it (None: not asked)."""
-        if self.strategy == "chunk":
-            if chunk is not None:
-                self.pending = list(chunk)
-            return self.pending.pop(0)
-        assert chunk is not None  # first and chain ask every step
-        if self.strategy == "first":
-            return chunk[0]
-        action = chunk[0] if self.previous is None else self.previous[1]
-        self.previous = chunk
-        return action
-
-
 def _query(agent: Agent, t: int, prompt: str | None, trace: EpisodeTrace) -> list[int]:
     """The agent's chunk for step ``t`` (SOL-Nav ids), timed into ``trace``."""
     t0 = time.perf_counter()
@@ -178,7 +144,7 @@ def run_episode(
         prompts=[] if record else None,
     )
     observer = _Observer(sim, episode, agent, prompt_cfg, resolutions, color_table, record)
-    executor = _Executor(strategy)
+    executor = ChunkExecutor(strategy)
     for t in range(max_steps):
         query = executor.wants_query
         prompt = observer.observe(t, trace, query or record) if observe else None

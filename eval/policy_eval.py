@@ -23,6 +23,7 @@ from solnav.pipeline.errors import PipelineError
 from solnav.pipeline.hashing import digest_of, fingerprints, local_files
 from solnav.pipeline.jsonio import read_json
 from solnav.pipeline.obs.prompt import PromptConfig
+from solnav.pipeline.policy.checkpoint import checkpoint_files
 from solnav.pipeline.shards import shard_files
 from solnav.pipeline.sim.scene_io import scene_inputs
 from solnav.pipeline.stage import BatchStage, identity_hash
@@ -137,15 +138,6 @@ def _input_files(cfg: EvalConfig, policy: str, eps: list[Episode]) -> list[Path]
             files += [cfg.offline / "manifest.json"] + shard_files(cfg.offline, "samples")
             files += shard_files(cfg.offline, "frames")
     return [f for f in files if f.is_file()]
-
-
-def checkpoint_files(root: Path) -> list[Path]:
-    """Every file of a train output a policy loads (weights, configs, spec, tokenizer), not the Trainer's
-    intermediate ``checkpoints/``, caches, logs or the lock."""
-    skip = ("checkpoints", ".cache", "_logs", ".lock")
-    return sorted(
-        p for p in Path(root).rglob("*") if p.is_file() and p.relative_to(root).parts[0] not in skip
-    )
 
 
 class PolicyEval(BatchStage):

@@ -84,9 +84,13 @@ def frames_table(traj: Trajectory, rep: Replay, cfg: ConvertConfig, schema: pa.S
     return pa.table(cols).cast(schema)
 
 
-def samples_table(traj: Trajectory, rep: Replay, cfg: ConvertConfig) -> tuple[pa.Table, float]:
+def samples_table(
+    traj: Trajectory, rep: Replay, cfg: ConvertConfig, labels: Sequence[Sequence[int]] | None = None
+) -> tuple[pa.Table, float]:
     """One row per (instruction, step); the observation part of a prompt is rendered once per step and
-    shared by the instructions on this trajectory (the instruction is substituted verbatim)."""
+    shared by the instructions on this trajectory (the instruction is substituted verbatim). ``labels``:
+    each step's chunk (default: the replayed actions from that step on, STOP-padded; DAgger gives the
+    expert's chunk from the state the agent was in)."""
     t0 = time.perf_counter()
     n = len(rep.frames)
     steps = [frame_steps(t, cfg.prompt) for t in range(n)]
@@ -98,7 +102,9 @@ def samples_table(traj: Trajectory, rep: Replay, cfg: ConvertConfig) -> tuple[pa
             )
             for t, fs in enumerate(steps)
         ]
-    chunks = [action_chunk(rep.actions, t) for t in range(n)]
+    chunks = (
+        [list(c) for c in labels] if labels is not None else [action_chunk(rep.actions, t) for t in range(n)]
+    )
     cols: dict[str, list] = defaultdict(list)
     for ep in traj.episodes:
         for t in range(n):

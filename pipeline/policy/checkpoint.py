@@ -75,6 +75,15 @@ def _local_source(root: Path, source: str) -> str:
     return str(local) if local.is_dir() else source
 
 
+def checkpoint_files(root: Path) -> list[Path]:
+    """Every file of a train output a policy loads (weights, configs, spec, tokenizer), not the Trainer's
+    intermediate ``checkpoints/``, caches, logs or the lock."""
+    skip = ("checkpoints", ".cache", "_logs", ".lock")
+    return sorted(
+        p for p in Path(root).rglob("*") if p.is_file() and p.relative_to(root).parts[0] not in skip
+    )
+
+
 class Policy:
     """A loaded SOL-Nav policy: ``predict(prompts) -> (chunks int64 (B, 4), probs float32 (B, 4, 4))``."""
 

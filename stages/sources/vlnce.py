@@ -126,6 +126,16 @@ def _simulator(sim_cfg: SimConfig) -> list[Any]:
     return _SIM_CACHE[key]
 
 
+def scene_simulator(sim_cfg: SimConfig, scene_path: Path) -> Any:
+    """This process's simulator for ``sim_cfg`` with ``scene_path`` open (each loaded once; DAgger's
+    rollouts use it too)."""
+    entry = _simulator(sim_cfg)
+    if entry[1] != scene_path:
+        entry[0].open_scene(scene_path)
+        entry[1] = scene_path
+    return entry[0]
+
+
 def _derive_actions(sim: Any, traj: Trajectory, cfg: ConvertConfig) -> list[int]:
     """Re-derive the expert actions (docs/formats.md), with the follower the demo generator also uses."""
     from solnav.pipeline.sim.follow import follow_waypoints
