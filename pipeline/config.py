@@ -23,7 +23,7 @@ from solnav.pipeline.errors import PipelineError
 
 T = TypeVar("T")
 
-STAGES = ("convert", "augment", "train", "eval")
+STAGES = ("convert", "augment", "train", "eval", "dagger")
 
 
 def read_toml(path: str | Path, what: str) -> dict[str, Any]:

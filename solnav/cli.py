@@ -45,7 +45,7 @@ app = typer.Typer(
     cls=_OneLineErrors, help="SOL-Nav structured observation language pipeline.", no_args_is_help=True
 )
 run_app = typer.Typer(
-    help="Run a stage of a job manifest: convert, augment, train, eval.", no_args_is_help=True
+    help="Run a stage of a job manifest: convert, augment, train, eval, dagger.", no_args_is_help=True
 )
 bench_app = typer.Typer(
     help="Benchmarks: ratios against straightforward references, same run.", no_args_is_help=True
@@ -60,6 +60,7 @@ STAGE_ENTRY = {
     "augment": ("solnav.stages.augment", "AugmentConfig", "run"),
     "train": ("solnav.train.run", "TrainConfig", "run"),
     "eval": ("solnav.eval.run", "EvalConfig", "run"),
+    "dagger": ("solnav.stages.dagger", "DaggerConfig", "run"),
 }
 
 SET_EXAMPLES = {
@@ -67,6 +68,7 @@ SET_EXAMPLES = {
     "augment": "augment.noise_copies=2",
     "train": "train.epochs=3",
     "eval": "eval.limit=20",
+    "dagger": "dagger.p=0.5",
 }
 
 
@@ -299,6 +301,41 @@ def run_eval(
     _run_stage(
         "eval", manifest, list(set_), as_json, jobs=jobs, executor=executor, address=address, wait=wait
     )
+
+
+@run_app.command("dagger")
+def run_dagger(
+    manifest: Path = typer.Argument(..., help=manifest_help("dagger")),
+    set_: list[str] = typer.Option([], "--set", help=set_help("dagger")),
+    jobs: int = typer.Option(1, "-j", "--jobs", help="Worker processes (local executor)."),
+    executor: str = typer.Option("local", "--executor", metavar="local|ray", help="Where tasks run."),
+    address: str | None = typer.Option(None, "--address", help="Ray cluster address."),
+    wait: bool = typer.Option(False, "--wait", help=WAIT_HELP),
+    as_json: bool = typer.Option(False, "--json", help="Print the summary as JSON only."),
+) -> None:
+    """Roll a checkpoint out mixed with the expert; write the visited states with the expert's labels."""
+    _run_stage(
+        "dagger", manifest, list(set_), as_json, jobs=jobs, executor=executor, address=address, wait=wait
+    )
+
+
+@app.command("rounds")
+def rounds(
+    manifest: Path = typer.Argument(..., help="Job manifest with [dagger], [train] and [eval] tables."),
+    set_: list[str] = typer.Option(
+        [], "--set", help="Override a key of any table, e.g. --set dagger.rounds=3 (TOML value; repeatable)."
+    ),
+    jobs: int = typer.Option(1, "-j", "--jobs", help="Worker processes for collection and eval."),
+    as_json: bool = typer.Option(False, "--json", help="Print the result as JSON only."),
+) -> None:
+    """DAgger rounds: evaluate round 0, then per round collect, train on the union, evaluate."""
+    from solnav.rounds import run_rounds
+
+    result = _guard(lambda: run_rounds(manifest, list(set_), jobs=jobs, progress=not as_json))
+    if as_json:
+        _emit(result, True)
+        return
+    sys.stdout.write(result["table"])
 
 
 @app.command("demo")
@@ -567,6 +604,23 @@ def bench_train(
         )  # fmt: skip
 
     _emit(_guard(go), as_json)
+
+
+@bench_app.command("dagger")
+def bench_dagger(
+    root: Path = typer.Argument(
+        Path("out/dagger_bench"), help="Where scripts/dagger_bench.sh wrote seed-*/."
+    ),
+    as_json: bool = typer.Option(False, "--json"),
+) -> None:
+    """DAgger rounds per training seed, merged: closed loop with intervals, SR against round 0, means."""
+    from solnav.bench.dagger import bench_dagger as fn
+
+    result = _guard(lambda: fn(root))
+    if as_json:
+        _emit(result, True)
+        return
+    sys.stdout.write(result["table"])
 
 
 @bench_app.command("surface")

@@ -14,10 +14,10 @@ runner = CliRunner()
 def test_help_lists_every_command():
     result = runner.invoke(app, ["--help"])
     assert result.exit_code == 0
-    for name in ("run", "demo", "prompt", "inspect", "bench", "doctor"):
+    for name in ("run", "demo", "prompt", "inspect", "bench", "doctor", "rounds"):
         assert name in result.output
     result = runner.invoke(app, ["run", "--help"])
-    for stage in ("convert", "augment", "train", "eval"):
+    for stage in ("convert", "augment", "train", "eval", "dagger"):
         assert stage in result.output
 
 

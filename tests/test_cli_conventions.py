@@ -22,7 +22,7 @@ def test_version() -> None:
     assert res.exit_code == 0 and res.stdout == f"solnav-pipeline {package_version()}\n"
 
 
-@pytest.mark.parametrize("stage", ["convert", "augment", "train", "eval"])
+@pytest.mark.parametrize("stage", ["convert", "augment", "train", "eval", "dagger"])
 def test_stage_help_names_its_own_table(stage: str) -> None:
     res = runner.invoke(app, ["run", stage, "--help"], env={"COLUMNS": "200"})
     assert res.exit_code == 0
