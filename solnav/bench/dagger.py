@@ -1,0 +1,111 @@
+"""The DAgger benchmark's table: ``pipeline rounds`` run once per training seed (scripts/dagger_bench.sh),
+merged. Per seed and round the closed loop with its 95% intervals next to the ``stop`` and ``random``
+baselines on the same episodes; per round the mean over seeds; and round k minus round 0 in SR per seed
+(the same episodes, so the difference is paired episode by episode, with a bootstrap interval)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from solnav.pipeline.errors import PipelineError
+from solnav.pipeline.jsonio import read_json
+from solnav.rounds import rounds_table
+
+
+def _episode_success(eval_dir: Path) -> dict[str, float]:
+    """``{episode_id: success}`` of the checkpoint in one round's eval."""
+    rows = {}
+    for p in sorted((eval_dir / "checkpoint" / "episodes").glob("*.json")):
+        r = read_json(p)
+        if r.get("status") == "ok" and r.get("success") is not None:
+            rows[r["episode_id"]] = float(r["success"])
+    return rows
+
+
+def _paired_sr(a: dict[str, float], b: dict[str, float], seed: int = 0) -> dict[str, Any]:
+    """SR of ``b`` minus ``a`` on their common episodes, with a 95% paired bootstrap interval."""
+    common = sorted(set(a) & set(b))
+    if not common:
+        return {"episodes": 0}
+    d = np.array([b[k] - a[k] for k in common])
+    rng = np.random.default_rng(seed)
+    boots = d[rng.integers(0, len(d), size=(2000, len(d)))].mean(axis=1)
+    lo, hi = np.percentile(boots, [2.5, 97.5])
+    return {"episodes": len(common), "diff": float(d.mean()), "ci95": [float(lo), float(hi)]}
+
+
+def bench_dagger(root: Path) -> dict[str, Any]:
+    """Merge ``root/seed-*/rounds.json`` into one result with its markdown table."""
+    runs = sorted(Path(root).glob("seed-*/rounds.json"))
+    if not runs:
+        raise PipelineError(f"{root}: no seed-*/rounds.json (run scripts/dagger_bench.sh first)")
+    seeds: dict[str, Any] = {}
+    text = []
+    for path in runs:
+        doc = read_json(path)
+        name = path.parent.name
+        base = _episode_success(path.parent / "round-0" / "eval")
+        paired = {
+            r["round"]: _paired_sr(base, _episode_success(path.parent / f"round-{r['round']}" / "eval"))
+            for r in doc["rounds"][1:]
+        }
+        seeds[name] = {"rounds": doc["rounds"], "sr_vs_round0": paired}
+        title = f"### {name} ({doc['split']}, strategy {doc['strategy']})"
+        text.append(f"{title}\n\n{rounds_table(doc['rounds'])}")
+        for k, p in paired.items():
+            if p["episodes"]:
+                lo, hi = p["ci95"]
+                text.append(
+                    f"round {k} minus round 0, SR on the same {p['episodes']} episodes: "
+                    f"{100 * p['diff']:+.1f} points [{100 * lo:+.1f}, {100 * hi:+.1f}]\n"
+                )
+    means = _means(seeds)
+    text.append(_means_table(means))
+    return {"root": str(root), "seeds": seeds, "means": means, "table": "\n".join(text)}
+
+
+def _means(seeds: dict[str, Any]) -> list[dict[str, Any]]:
+    """Per round, the mean over seeds of the checkpoint's SR, SPL, NE, STOP rate and step-0 accuracies."""
+    by_round: dict[int, list[dict[str, Any]]] = {}
+    for s in seeds.values():
+        for r in s["rounds"]:
+            by_round.setdefault(r["round"], []).append(r)
+    out = []
+    for k, rows in sorted(by_round.items()):
+        cps = [r["eval"].get("checkpoint", {}) for r in rows]
+        reads = [r.get("reads") or {} for r in rows]
+
+        def mean(values: list[Any]) -> float | None:
+            vals = [v for v in values if v is not None]
+            return float(np.mean(vals)) if vals else None
+
+        out.append(
+            {
+                "round": k,
+                "seeds": len(rows),
+                **{m: mean([c.get(m) for c in cps]) for m in ("success", "spl", "ne", "stop_rate")},
+                "step0_intact": mean([r.get("step0_intact") for r in reads]),
+                "step0_grids_swapped": mean([r.get("step0_grids_swapped") for r in reads]),
+            }
+        )
+    return out
+
+
+def _means_table(means: list[dict[str, Any]]) -> str:
+    def f(v: float | None, scale: float = 100.0, digits: int = 1) -> str:
+        return "-" if v is None else f"{scale * v:.{digits}f}"
+
+    lines = [
+        "### mean over seeds\n",
+        "| round | seeds | SR % | SPL % | NE m | STOP % | step-0 acc | grids swapped |",
+        "|---:|---:|---:|---:|---:|---:|---:|---:|",
+    ]
+    for m in means:
+        lines.append(
+            f"| {m['round']} | {m['seeds']} | {f(m['success'])} | {f(m['spl'])} | {f(m['ne'], 1, 2)} | "
+            f"{f(m['stop_rate'])} | {f(m['step0_intact'], 1, 3)} | {f(m['step0_grids_swapped'], 1, 3)} |"
+        )
+    return "\n".join(lines) + "\n"
