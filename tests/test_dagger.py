@@ -271,3 +271,15 @@ def _toml_value(v: object) -> str:
     if isinstance(v, list):
         return "[" + ", ".join(_toml_value(x) for x in v) + "]"
     return str(v)
+
+
+@pytest.mark.slow
+def test_ray_executor_gives_the_same_bytes(demo_root, demo_convert, demo_checkpoint, collected, tmp_path):
+    pytest.importorskip("ray")
+    run(
+        _cfg(demo_root, demo_convert, demo_checkpoint, tmp_path / "ray"),
+        progress=False,
+        jobs=2,
+        executor="ray",
+    )
+    assert _digests(tmp_path / "ray") == _digests(collected)
