@@ -118,24 +118,38 @@ What determines a frame and its prompt (`manifest.json` key `observation_spec`, 
 {manifest["observation_spec"]["version"]}): readers, training and evaluation refuse a corpus or a setting
 that differs from it.
 
-{spec_markdown(ObservationSpec.from_dict(manifest["observation_spec"]))}
-
-{sources_section(*fmt.citation)}
-
-{usage_section(list(schemas), splits[0])}
-
-{schema_section(schemas)}
+{card_reference(manifest, fmt.citation, schemas, splits[0])}
 """
-    meta = {
+    meta = card_meta(
+        out,
+        counts["samples"],
+        f"SOL-Nav {source} corpus",
+        ["vision-and-language-navigation", fmt.tag, "matterport3d", "solnav"],
+    )
+    title = f"SOL-Nav corpus: {cfg.dataset} ({', '.join(splits)})"
+    return dataset_card(title, _card_configs(splits), body, manifest["shards"], meta, schemas)
+
+
+def card_reference(
+    manifest: dict[str, Any], citation: tuple[str, str], schemas: dict[str, Any], split: str
+) -> str:
+    """The card sections every corpus ends with: its spec, sources and terms, how to load it, schemas."""
+    spec = spec_markdown(ObservationSpec.from_dict(manifest["observation_spec"]))
+    return "\n\n".join(
+        [spec, sources_section(*citation), usage_section(list(schemas), split), schema_section(schemas)]
+    )
+
+
+def card_meta(out: Path, samples: int, pretty: str, tags: list[str]) -> dict[str, Any]:
+    """The card's Hub metadata of a corpus."""
+    return {
         **CARD_LICENSE,
         "task_categories": ["robotics", "text-classification"],
         "language": languages(out),
-        "size_categories": [size_category(counts["samples"])],
-        "pretty_name": f"SOL-Nav {source} corpus",
-        "tags": ["vision-and-language-navigation", fmt.tag, "matterport3d", "solnav"],
+        "size_categories": [size_category(samples)],
+        "pretty_name": pretty,
+        "tags": tags,
     }
-    title = f"SOL-Nav corpus: {cfg.dataset} ({', '.join(splits)})"
-    return dataset_card(title, _card_configs(splits), body, manifest["shards"], meta, schemas)
 
 
 def _card_configs(splits: list[str]) -> dict[str, list[str]]:

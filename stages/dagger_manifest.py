@@ -9,9 +9,8 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from solnav.pipeline.corpus import MANIFEST
-from solnav.pipeline.datacard import languages, schema_section, sources_section, usage_section
-from solnav.pipeline.shards import CARD_LICENSE, dataset_card, shard_schemas, size_category
-from solnav.pipeline.spec import ObservationSpec, spec_markdown
+from solnav.pipeline.shards import dataset_card, shard_schemas
+from solnav.stages.convert_manifest import card_meta, card_reference
 from solnav.stages.convert_plan import natural_key
 from solnav.stages.sources import get_source
 
@@ -102,22 +101,10 @@ file with its sha256 and every episode's outcome are in `manifest.json`.
 
 The source corpus's, unchanged: this corpus trains beside it.
 
-{spec_markdown(ObservationSpec.from_dict(manifest["observation_spec"]))}
-
-{sources_section(*fmt.citation)}
-
-{usage_section(list(schemas), splits[0])}
-
-{schema_section(schemas)}
+{card_reference(manifest, fmt.citation, schemas, splits[0])}
 """
-    meta = {
-        **CARD_LICENSE,
-        "task_categories": ["robotics", "text-classification"],
-        "language": languages(out),
-        "size_categories": [size_category(counts["samples"])],
-        "pretty_name": f"SOL-Nav {fmt.title} DAgger round {d['round']}",
-        "tags": ["vision-and-language-navigation", fmt.tag, "matterport3d", "solnav", "dagger"],
-    }
+    tags = ["vision-and-language-navigation", fmt.tag, "matterport3d", "solnav", "dagger"]
+    meta = card_meta(out, counts["samples"], f"SOL-Nav {fmt.title} DAgger round {d['round']}", tags)
     title = f"SOL-Nav DAgger corpus: {ccfg.dataset} round {d['round']} ({', '.join(splits)})"
     return dataset_card(title, {"samples": splits, "frames": splits}, body, manifest["shards"], meta, schemas)
 
