@@ -308,6 +308,8 @@ class DaggerStage(CorpusStage):
         manifest = manifest_core(self, records, self.source.spec)
         manifest.update(dagger_accounting(self.cfg, records, self.checkpoint_sha256))
         manifest = public(manifest, self.out, self.roots)
+        # relative to the output, not by root name: a round's manifest names the round that acted
+        manifest["dagger"]["checkpoint"] = portable_name(Path(self.cfg.checkpoint).absolute(), self.out)
         manifest = publish(self.out, manifest, lambda m: dagger_card(self.cfg, self.ccfg, self.out, m))
         rollout_s = sum(r["timing"].get("rollout_s", 0.0) for r in results)
         status = "collected" if not reused else f"resumed ({reused} shards reused)"
