@@ -283,3 +283,16 @@ def test_ray_executor_gives_the_same_bytes(demo_root, demo_convert, demo_checkpo
         executor="ray",
     )
     assert _digests(tmp_path / "ray") == _digests(collected)
+
+
+def test_a_changed_checkpoint_is_never_up_to_date(demo_root, demo_convert, demo_checkpoint, tmp_path) -> None:
+    import shutil
+
+    ckpt = tmp_path / "ckpt"
+    shutil.copytree(demo_checkpoint, ckpt)
+    cfg = _cfg(demo_root, demo_convert, ckpt, tmp_path / "o", limit=1, max_steps=10)
+    run(cfg, progress=False)
+    card = ckpt / "README.md"
+    card.write_text(card.read_text() + "\nedited\n")
+    with pytest.raises(PipelineError, match="other input files .*README.md"):
+        run(cfg, progress=False)
