@@ -98,6 +98,7 @@ def run_rounds(
                 "takeovers",
                 "kept_policy_share",
                 "skipped_by_reason",
+                "seconds",
             )
         }
         row["eval"] = _evaluate(ecfg, checkpoint, here / "eval", jobs, progress)
