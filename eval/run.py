@@ -19,7 +19,6 @@ depend on ``jobs`` or on the executor.
 from __future__ import annotations
 
 import dataclasses
-import os
 from pathlib import Path
 from typing import Any
 
@@ -34,6 +33,7 @@ from solnav.eval.policy_eval import PolicyEval, selection_holdout
 from solnav.eval.worker import cached_agent
 from solnav.pipeline.episodes import read_split
 from solnav.pipeline.errors import PipelineError
+from solnav.pipeline.executors import worker_threads
 from solnav.pipeline.lock import out_dir_lock
 from solnav.pipeline.obs.prompt import PromptConfig
 from solnav.pipeline.obs.segment import cached_segmenter
@@ -58,7 +58,7 @@ def _run_policy(
     exclude: set[str],
 ) -> tuple[dict[str, Any], list[dict[str, Any]]]:
     """One policy's summary and episode records."""
-    threads = max(1, (os.cpu_count() or 1) // jobs) if executor == "local" and jobs > 1 else 0
+    threads = worker_threads(executor, jobs)
     stage = PolicyEval(cfg, policy, prompt, obs, threads, exclude)
     stage.warnings = warnings
     summary = stage.run(progress=progress, executor=executor, jobs=jobs, address=address)

@@ -28,6 +28,7 @@ import os
 import re
 import shutil
 from collections.abc import Callable, Iterator, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from types import TracebackType
 from typing import Any
@@ -79,6 +80,7 @@ __all__ = [
     "MANIFEST",
     "SAMPLES",
     "Corpus",
+    "CorpusShard",
     "CorpusStage",
     "CorpusWriter",
     "FrameStore",
@@ -361,6 +363,29 @@ def shard_path(kind: str, split: str, index: int, count: int) -> str:
     return f"{kind}/{shard_name(split, index, count)}"
 
 
+@dataclass(frozen=True)
+class CorpusShard:
+    """One unit of a corpus-writing stage that fills shard ``index`` of ``count`` of a split (convert,
+    dagger): its name, its completion record's id and the paths of its shards."""
+
+    out: Path
+    split: str
+    index: int
+    count: int
+
+    @property
+    def shard_id(self) -> str:
+        return shard_name(self.split, self.index, self.count).removesuffix(".parquet")
+
+    @property
+    def unit_id(self) -> str:
+        return self.shard_id
+
+    def path(self, kind: str) -> str:
+        """The path of this unit's ``kind`` shard inside the corpus (``samples/train-00000-of-00002...``)."""
+        return shard_path(kind, self.split, self.index, self.count)
+
+
 def load_manifest_json(out_dir: Path) -> dict[str, Any]:
     p = Path(out_dir) / MANIFEST
     if not p.is_file():
@@ -477,6 +502,14 @@ class CorpusStage(BatchStage):
 
     def has_results(self) -> bool:
         return has_records(self.out, (MANIFEST,))
+
+    def skip_reasons_if_empty(self, plan: Sequence[Any]) -> list[str] | None:
+        """The skip reasons of every episode the units accounted for when no unit wrote a frame (the
+        job made no corpus: :meth:`BatchStage.nothing_made` words it), else None."""
+        records = [load_valid_record(self.out, u.unit_id, self.job_hash, verify_hash=False) for u in plan]
+        if any(r is None or r["frames"] for r in records):
+            return None
+        return [str(a.get("reason")) for r in records if r for a in r["episodes"]]
 
     def finished_manifest(self) -> dict[str, Any] | None:
         """The manifest of a finished output of this job, else None (work the rest)."""

@@ -262,3 +262,10 @@ def _drain_ray(q: Any, on_tick: Tick) -> None:
         except Empty:
             return
         on_tick(n)
+
+
+def worker_threads(executor: str, jobs: int) -> int:
+    """Torch CPU threads per pool worker: cores / jobs for a local pool of several (with torch's default
+    every worker starts one thread per core and they slow each other down several-fold), else 0 (torch's
+    default)."""
+    return max(1, (os.cpu_count() or 1) // jobs) if executor == "local" and jobs > 1 else 0

@@ -25,11 +25,11 @@ from solnav.pipeline.config import to_dict
 from solnav.pipeline.corpus import (
     FRAMES,
     SAMPLES,
+    CorpusShard,
     CorpusStage,
     CorpusWriter,
     manifest_core,
     publish,
-    shard_path,
     unit_records,
 )
 from solnav.pipeline.episodes import Episode, Skipped
@@ -49,7 +49,7 @@ from solnav.pipeline.shards import (
 )
 from solnav.pipeline.sim.base import ActionSpaceConfig, SimConfig, resolve_sim
 from solnav.pipeline.spec import ObservationSpec
-from solnav.pipeline.stage import identity_hash, load_valid_record
+from solnav.pipeline.stage import identity_hash
 from solnav.stages.convert_manifest import convert_summary, corpus_card, manifest_accounting, skip_entry
 from solnav.stages.convert_plan import group_trajectories, natural_key, plan_shards
 from solnav.stages.convert_rows import drift, frames_table, samples_schema, samples_table
@@ -150,22 +150,10 @@ class ConvertConfig:
 
 
 @dataclass(frozen=True)
-class ShardTask:
-    out: Path
-    split: str
-    index: int
-    count: int
+class ShardTask(CorpusShard):
     trajectories: tuple[Trajectory, ...]
     cfg: ConvertConfig
     config_hash: str
-
-    @property
-    def shard_id(self) -> str:
-        return shard_name(self.split, self.index, self.count).removesuffix(".parquet")
-
-    @property
-    def unit_id(self) -> str:
-        return self.shard_id
 
     @property
     def size(self) -> int:
@@ -195,8 +183,8 @@ def convert_shard(task: ShardTask, tick: Any) -> dict[str, Any]:
     accounting: list[dict[str, Any]] = []
     frames = 0
     with CorpusWriter(task.out, task.shard_id, task.config_hash, cfg.parquet) as unit:
-        fw = unit.open(shard_path(FRAMES, task.split, task.index, task.count), frames_schema(cfg.resolutions))
-        sw = unit.open(shard_path(SAMPLES, task.split, task.index, task.count), samples_schema(cfg))
+        fw = unit.open(task.path(FRAMES), frames_schema(cfg.resolutions))
+        sw = unit.open(task.path(SAMPLES), samples_schema(cfg))
         for traj in task.trajectories:
             try:
                 rep = play(traj)
@@ -344,10 +332,10 @@ class ConvertStage(CorpusStage):
     def nothing_made(self, plan: Sequence[ShardTask]) -> str | None:
         """Every trajectory of every shard skipped while replaying (``max_steps`` below every path, a
         navigation map the starts all miss): the job converted nothing, which is not a corpus."""
-        records = [load_valid_record(self.out, t.shard_id, self.job_hash, verify_hash=False) for t in plan]
-        if any(r is None or r["frames"] for r in records):
+        replayed = self.skip_reasons_if_empty(plan)
+        if replayed is None:
             return None
-        skips = [s.reason for s in self.skipped] + [a["reason"] for r in records for a in r["episodes"]]
+        skips = [s.reason for s in self.skipped] + replayed
         why = ", ".join(f"{k} {n}" for k, n in sorted(Counter(skips).items()))
         return (
             f"convert: no episode of {self.cfg.episodes} was converted: all {len(skips)} were skipped "

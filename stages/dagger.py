@@ -16,14 +16,11 @@ output (the mixing draws are seeded per episode), ``-j`` and Ray.
 
 from __future__ import annotations
 
-import os
 from collections import Counter
 from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Literal
-
-import pyarrow as pa
 
 from solnav.pipeline.config import from_dict, to_dict
 from solnav.pipeline.corpus import (
@@ -35,6 +32,7 @@ from solnav.pipeline.corpus import (
 )
 from solnav.pipeline.episodes import Episode
 from solnav.pipeline.errors import PipelineError
+from solnav.pipeline.executors import worker_threads
 from solnav.pipeline.hashing import digest_of, fingerprints, local_files
 from solnav.pipeline.policy.checkpoint import checkpoint_files
 from solnav.pipeline.policy.strategy import STRATEGIES
@@ -42,15 +40,13 @@ from solnav.pipeline.portable import portable_name, public
 from solnav.pipeline.shards import SCHEMA_VERSION, WriterOptions
 from solnav.pipeline.sim import check_backend
 from solnav.pipeline.sim.follow import GOAL_RADIUS, MID_GOAL_RADIUS
-from solnav.pipeline.stage import identity_hash, load_valid_record
+from solnav.pipeline.stage import identity_hash
 from solnav.stages.convert import ConvertConfig
 from solnav.stages.convert_plan import natural_key, plan_shards
-from solnav.stages.convert_rows import samples_schema as convert_samples_schema
 from solnav.stages.dagger_manifest import dagger_accounting, dagger_card, dagger_summary
-from solnav.stages.dagger_rollout import PROVENANCE, ShardTask, cached_policy, collect_shard
+from solnav.stages.dagger_rollout import STAGE, ShardTask, cached_policy, collect_shard
 from solnav.stages.sources import Trajectory, get_source
 
-STAGE = "dagger"
 PRELOAD = (
     "solnav.stages.dagger_rollout",
     "solnav.pipeline.sim.mesh",
@@ -147,13 +143,6 @@ class DaggerConfig:
         return 0.0 if self.p == 0 else float(self.p**self.round)
 
 
-def samples_schema(ccfg: ConvertConfig) -> pa.Schema:
-    """The source format's samples schema plus the provenance columns."""
-    base = convert_samples_schema(ccfg)
-    meta = {**(base.metadata or {}), b"solnav.stage": STAGE.encode()}
-    return pa.schema([*base, *PROVENANCE], metadata=meta)
-
-
 def _local(cfg_value: Path | None, recorded: Any, key: str) -> Path:
     """A path setting, or the source corpus's recorded one when it exists here."""
     if cfg_value is not None:
@@ -201,7 +190,7 @@ class DaggerStage(CorpusStage):
     unit_fn = collect_shard
     preload = PRELOAD
 
-    def __init__(self, cfg: DaggerConfig, jobs: int = 1) -> None:
+    def __init__(self, cfg: DaggerConfig, threads: int = 0) -> None:
         if not Path(cfg.checkpoint).is_dir():
             raise PipelineError(f"dagger.checkpoint: {cfg.checkpoint}: not found (a train output dir)")
         self.cfg = cfg
@@ -212,7 +201,7 @@ class DaggerStage(CorpusStage):
         self.ccfg = source_config(cfg, self.source)
         self.episodes = self._read_episodes()
         self.policy = cached_policy(cfg.checkpoint)
-        self.threads = max(1, (os.cpu_count() or 1) // jobs) if jobs > 1 else 0
+        self.threads = threads
         stored = to_dict(cfg)
         identity = {k: v for k, v in stored.items() if k not in ROUNDS_KEYS}
         job_hash = identity_hash({**identity, "schema_version": SCHEMA_VERSION})
@@ -282,10 +271,10 @@ class DaggerStage(CorpusStage):
 
     def nothing_made(self, plan: Sequence[ShardTask]) -> str | None:
         """No episode kept: an empty corpus is never a result; the reasons are named."""
-        records = [load_valid_record(self.out, t.unit_id, self.job_hash, verify_hash=False) for t in plan]
-        if any(r is None or r["frames"] for r in records):
+        skips = self.skip_reasons_if_empty(plan)
+        if skips is None:
             return None
-        reasons = Counter(a.get("reason") for r in records if r for a in r["episodes"])
+        reasons = Counter(skips)
         why = ", ".join(f"{k} {n}" for k, n in sorted(reasons.items()))
         return (
             f"dagger: no episode was kept ({why}); loosen dagger.keep_ratio / keep_ratio_takeover / "
@@ -327,5 +316,5 @@ def run(
     wait: bool = False,
 ) -> dict[str, Any]:
     """Collect (or finish collecting) one DAgger round; returns a JSON-able summary."""
-    stage = DaggerStage(cfg, jobs if executor == "local" else 1)
+    stage = DaggerStage(cfg, worker_threads(executor, jobs))
     return stage.run(progress=progress, executor=executor, jobs=jobs, address=address, wait=wait)

@@ -32,18 +32,19 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import pyarrow as pa
 
-from solnav.pipeline.corpus import FRAMES, SAMPLES, CorpusWriter, shard_path
+from solnav.pipeline.corpus import FRAMES, SAMPLES, CorpusShard, CorpusWriter
 from solnav.pipeline.episodes import Episode
 from solnav.pipeline.errors import PipelineError, SetupError
 from solnav.pipeline.obs.actions import CHUNK_SIZE, Action
 from solnav.pipeline.obs.grids import Frame, extract_grids
 from solnav.pipeline.obs.prompt import frame_steps, previous_actions
 from solnav.pipeline.policy.strategy import ChunkExecutor
-from solnav.pipeline.shards import frames_schema, shard_name
+from solnav.pipeline.shards import frames_schema
 from solnav.pipeline.sim.base import Pose, Simulator
 from solnav.pipeline.sim.follow import WaypointExpert
 from solnav.pipeline.sim.replay import Replay
 from solnav.stages.convert_rows import frames_table, samples_table
+from solnav.stages.convert_rows import samples_schema as convert_samples_schema
 from solnav.stages.sources import Trajectory
 from solnav.stages.sources.vlnce import scene_simulator
 
@@ -51,6 +52,7 @@ if TYPE_CHECKING:
     from solnav.stages.convert import ConvertConfig
     from solnav.stages.dagger import DaggerConfig
 
+STAGE = "dagger"
 EXPERT = "expert"
 POLICY = "policy"
 
@@ -75,6 +77,9 @@ class Rollout:
     chunk, the actor and the waypoint aimed at."""
 
     replay: Replay
+    path: list[np.ndarray]
+    """The waypoints the expert aimed along (the reference path, else the goals)."""
+    goal: np.ndarray
     labels: list[list[int]] = field(default_factory=list)
     actors: list[str] = field(default_factory=list)
     waypoints: list[int] = field(default_factory=list)
@@ -179,7 +184,7 @@ def rollout(
     )
     executor = ChunkExecutor(cfg.strategy)
     goal = np.asarray(ep.goals[0] if ep.goals else expert.path[-1], dtype=np.float64)
-    out = Rollout(Replay([], [], [], start.position, {}))
+    out = Rollout(Replay([], [], [], start.position, {}), expert.path, goal)
     rep, wp = out.replay, expert.first
     for t in range(cfg.max_steps):
         pose = sim.get_pose()
@@ -219,15 +224,14 @@ def rollout(
     return out
 
 
-def episode_outcome(sim: Simulator, ep: Episode, out: Rollout) -> dict[str, Any]:
+def episode_outcome(sim: Simulator, out: Rollout) -> dict[str, Any]:
     """What the keep-filter and the manifest need: the distance left to the goal, the path walked, the
     reference path's length and their ratio, who acted how often."""
     positions = [p for p, _ in out.replay.poses] + [out.replay.final_position]
     walked = float(sum(np.linalg.norm(b - a) for a, b in zip(positions, positions[1:], strict=False)))
-    ref = [np.asarray(p, dtype=np.float64) for p in (ep.reference_path or ep.goals)]
+    ref = out.path
     reference = float(sum(np.linalg.norm(b - a) for a, b in zip(ref, ref[1:], strict=False)))
-    goal = np.asarray(ep.goals[0] if ep.goals else ref[-1], dtype=np.float64)
-    left = float(sim.geodesic_distance(out.replay.final_position, goal))
+    left = float(sim.geodesic_distance(out.replay.final_position, out.goal))
     actors = Counter(out.actors)
     return {
         "steps": len(out.replay.actions),
@@ -261,13 +265,9 @@ def keep_reason(cfg: DaggerConfig, outcome: dict[str, Any]) -> str | None:
 
 
 @dataclass(frozen=True)
-class ShardTask:
+class ShardTask(CorpusShard):
     """One shard of one split's episodes (each a trajectory of its own: rollouts differ per instruction)."""
 
-    out: Path
-    split: str
-    index: int
-    count: int
     trajectories: tuple[Trajectory, ...]
     cfg: DaggerConfig
     ccfg: ConvertConfig
@@ -278,16 +278,15 @@ class ShardTask:
     threads: int = 0
 
     @property
-    def shard_id(self) -> str:
-        return shard_name(self.split, self.index, self.count).removesuffix(".parquet")
-
-    @property
-    def unit_id(self) -> str:
-        return self.shard_id
-
-    @property
     def size(self) -> int:
         return len(self.trajectories)
+
+
+def samples_schema(ccfg: ConvertConfig) -> pa.Schema:
+    """The source format's samples schema plus the provenance columns."""
+    base = convert_samples_schema(ccfg)
+    meta = {**(base.metadata or {}), b"solnav.stage": STAGE.encode()}
+    return pa.schema([*base, *PROVENANCE], metadata=meta)
 
 
 def _provenance(task: ShardTask, out: Rollout, table: pa.Table, traj: Trajectory) -> pa.Table:
@@ -317,8 +316,6 @@ def _color_table(rules: dict[str, Any] | None) -> Any:
 
 def collect_shard(task: ShardTask, tick: Any) -> dict[str, Any]:
     """Roll out one shard's episodes; publish the kept ones' frames + samples, then the record."""
-    from solnav.stages.dagger import samples_schema
-
     cfg, ccfg = task.cfg, task.ccfg
     policy = cached_policy(cfg.checkpoint, task.threads) if cfg.beta_value < 1 else None
     table = _color_table(task.color_rules)
@@ -326,17 +323,15 @@ def collect_shard(task: ShardTask, tick: Any) -> dict[str, Any]:
     timing: Counter[str] = Counter()
     frames = 0
     with CorpusWriter(task.out, task.shard_id, task.job_hash, cfg.parquet) as unit:
-        fw = unit.open(
-            shard_path(FRAMES, task.split, task.index, task.count), frames_schema(ccfg.resolutions)
-        )
-        sw = unit.open(shard_path(SAMPLES, task.split, task.index, task.count), samples_schema(ccfg))
+        fw = unit.open(task.path(FRAMES), frames_schema(ccfg.resolutions))
+        sw = unit.open(task.path(SAMPLES), samples_schema(ccfg))
         for traj in task.trajectories:
             ep = traj.episodes[0]
             entry = {"split": ep.split, "episode_id": ep.episode_id}
             try:
                 sim = scene_simulator(ccfg.sim, traj.scene_path)
                 out = rollout(sim, ep, policy, cfg, ccfg, table)
-                outcome = episode_outcome(sim, ep, out)
+                outcome = episode_outcome(sim, out)
             except SetupError:
                 raise
             except PipelineError as exc:  # the episode's own fault (a start off the map): recorded

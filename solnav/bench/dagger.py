@@ -1,7 +1,7 @@
 """The DAgger benchmark's table: ``pipeline rounds`` run once per training seed (scripts/dagger_bench.sh),
 merged. Per seed and round the closed loop with its 95% intervals next to the ``stop`` and ``random``
 baselines on the same episodes; per round the mean over seeds; and round k minus round 0 in SR per seed
-(the same episodes, so the difference is paired episode by episode, with a bootstrap interval)."""
+(eval's paired difference: the same episodes, with a paired bootstrap interval)."""
 
 from __future__ import annotations
 
@@ -10,31 +10,22 @@ from typing import Any
 
 import numpy as np
 
+from solnav.eval.metrics import paired_difference
 from solnav.pipeline.errors import PipelineError
 from solnav.pipeline.jsonio import read_json
 from solnav.rounds import rounds_table
 
 
-def _episode_success(eval_dir: Path) -> dict[str, float]:
-    """``{episode_id: success}`` of the checkpoint in one round's eval."""
-    rows = {}
-    for p in sorted((eval_dir / "checkpoint" / "episodes").glob("*.json")):
-        r = read_json(p)
-        if r.get("status") == "ok" and r.get("success") is not None:
-            rows[r["episode_id"]] = float(r["success"])
-    return rows
+def _records(eval_dir: Path) -> list[dict[str, Any]]:
+    """The checkpoint's evaluated episode records in one round's eval."""
+    rows = [read_json(p) for p in sorted((eval_dir / "checkpoint" / "episodes").glob("*.json"))]
+    return [r for r in rows if r.get("status") == "ok"]
 
 
-def _paired_sr(a: dict[str, float], b: dict[str, float], seed: int = 0) -> dict[str, Any]:
-    """SR of ``b`` minus ``a`` on their common episodes, with a 95% paired bootstrap interval."""
-    common = sorted(set(a) & set(b))
-    if not common:
-        return {"episodes": 0}
-    d = np.array([b[k] - a[k] for k in common])
-    rng = np.random.default_rng(seed)
-    boots = d[rng.integers(0, len(d), size=(2000, len(d)))].mean(axis=1)
-    lo, hi = np.percentile(boots, [2.5, 97.5])
-    return {"episodes": len(common), "diff": float(d.mean()), "ci95": [float(lo), float(hi)]}
+def _paired_sr(base: list[dict[str, Any]], rows: list[dict[str, Any]]) -> dict[str, Any]:
+    """SR of ``rows`` minus ``base`` on their common episodes (eval's paired difference)."""
+    d = paired_difference(rows, base)
+    return {"episodes": d["episodes"], "diff": d["success"]["mean"], "ci95": d["success"]["ci95"]}
 
 
 def bench_dagger(root: Path) -> dict[str, Any]:
@@ -47,16 +38,16 @@ def bench_dagger(root: Path) -> dict[str, Any]:
     for path in runs:
         doc = read_json(path)
         name = path.parent.name
-        base = _episode_success(path.parent / "round-0" / "eval")
+        base = _records(path.parent / "round-0" / "eval")
         paired = {
-            r["round"]: _paired_sr(base, _episode_success(path.parent / f"round-{r['round']}" / "eval"))
+            r["round"]: _paired_sr(base, _records(path.parent / f"round-{r['round']}" / "eval"))
             for r in doc["rounds"][1:]
         }
         seeds[name] = {"rounds": doc["rounds"], "sr_vs_round0": paired}
         title = f"### {name} ({doc['split']}, strategy {doc['strategy']})"
         text.append(f"{title}\n\n{rounds_table(doc['rounds'])}")
         for k, p in paired.items():
-            if p["episodes"]:
+            if p["episodes"] and p["ci95"]:
                 lo, hi = p["ci95"]
                 text.append(
                     f"round {k} minus round 0, SR on the same {p['episodes']} episodes: "
