@@ -42,15 +42,21 @@ def _closed_loop(summary: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
-def _reads(checkpoint: Path, split: str) -> dict[str, Any]:
-    """Step-0 accuracy intact and with the grids swapped, from the checkpoint's reading report."""
+READ_PARTS = ("grids", "instruction", "prev_actions")
+"""The prompt parts whose swap the table shows beside the intact step-0 accuracy."""
+
+
+def checkpoint_reads(checkpoint: Path, split: str) -> dict[str, Any]:
+    """Step-0 accuracy intact and with the grids, the instruction and the previous actions each taken
+    from another trajectory's sample, from the checkpoint's reading report (train's metrics.json)."""
     metrics = Path(checkpoint) / "metrics.json"
     reads = (read_json(metrics).get("reads") or {}).get(split) if metrics.is_file() else None
     if not reads:
         return {}
+    parts = reads["parts"]
     return {
         "step0_intact": reads["intact"]["step0_accuracy"],
-        "step0_grids_swapped": reads["parts"]["grids"]["step0_accuracy"],
+        **{f"step0_{p}_swapped": parts[p]["step0_accuracy"] for p in READ_PARTS if p in parts},
         "reads_samples": reads.get("samples"),
     }
 
@@ -77,7 +83,7 @@ def run_rounds(
     checkpoint, data = Path(dcfg.checkpoint), list(tcfg.data)
     rows = [{"round": 0, "beta": None, "checkpoint": str(checkpoint), "collected": None}]
     rows[0]["eval"] = _evaluate(ecfg, checkpoint, root / "round-0" / "eval", jobs, progress)
-    rows[0]["reads"] = _reads(checkpoint, tcfg.eval_splits[0])
+    rows[0]["reads"] = checkpoint_reads(checkpoint, tcfg.eval_splits[0])
     for k in range(1, dcfg.rounds + 1):
         here = root / f"round-{k}"
         if progress:
@@ -102,7 +108,7 @@ def run_rounds(
             )
         }
         row["eval"] = _evaluate(ecfg, checkpoint, here / "eval", jobs, progress)
-        row["reads"] = _reads(checkpoint, tcfg.eval_splits[0])
+        row["reads"] = checkpoint_reads(checkpoint, tcfg.eval_splits[0])
         rows.append(row)
     result = {"manifest": str(manifest), "split": ecfg.split, "strategy": ecfg.strategy, "rounds": rows}
     write_json_atomic(root / "rounds.json", result)
@@ -118,14 +124,18 @@ def _pct(value: Any, ci: Any = None) -> str:
     return text + (f" [{100 * ci[0]:.1f}, {100 * ci[1]:.1f}]" if ci else "")
 
 
+def _acc(reads: dict[str, Any], key: str) -> str:
+    return "-" if reads.get(key) is None else f"{reads[key]:.3f}"
+
+
 def rounds_table(rows: list[dict[str, Any]]) -> str:
     """Markdown, one line per round: collected, the checkpoint's SR / SPL / NE (95% CI), STOP rate, the
-    baselines' SR on the same episodes, and step-0 accuracy intact / grids swapped."""
+    baselines' SR on the same episodes, and step-0 accuracy intact and with each read part swapped."""
     head = (
         "| round | beta | kept episodes (samples) | SR % | SPL % | NE m | STOP | stop SR | random SR | "
-        "step-0 acc | grids swapped |"
+        "step-0 acc | grids swapped | instruction swapped | prev. actions swapped |"
     )
-    lines = [head, "|---:|---:|---|---|---:|---:|---:|---:|---:|---:|---:|"]
+    lines = [head, "|---:|---:|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for r in rows:
         ev = r["eval"]
         cp, stop, rnd = ev.get("checkpoint", {}), ev.get("stop", {}), ev.get("random", {})
@@ -133,12 +143,13 @@ def rounds_table(rows: list[dict[str, Any]]) -> str:
         kept = "-" if not col else f"{col['collected']} of {col['episodes']} ({col['samples']})"
         ne = "-" if cp.get("ne") is None else f"{cp['ne']:.2f}"
         reads = r.get("reads") or {}
-        acc = "-" if "step0_intact" not in reads else f"{reads['step0_intact']:.3f}"
-        swapped = "-" if "step0_grids_swapped" not in reads else f"{reads['step0_grids_swapped']:.3f}"
+        acc = " | ".join(
+            _acc(reads, k) for k in ("step0_intact", *(f"step0_{p}_swapped" for p in READ_PARTS))
+        )
         beta = "-" if r["beta"] is None else f"{r['beta']:.3g}"
         lines.append(
             f"| {r['round']} | {beta} | {kept} | {_pct(cp.get('success'), cp.get('success_ci95'))} | "
             f"{_pct(cp.get('spl'))} | {ne} | {_pct(cp.get('stop_rate'))} | {_pct(stop.get('success'))} | "
-            f"{_pct(rnd.get('success'))} | {acc} | {swapped} |"
+            f"{_pct(rnd.get('success'))} | {acc} |"
         )
     return "\n".join(lines) + "\n"

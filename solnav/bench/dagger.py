@@ -13,7 +13,7 @@ import numpy as np
 from solnav.eval.metrics import paired_difference
 from solnav.pipeline.errors import PipelineError
 from solnav.pipeline.jsonio import read_json
-from solnav.rounds import rounds_table
+from solnav.rounds import READ_PARTS, checkpoint_reads, rounds_table
 
 
 def _records(eval_dir: Path) -> list[dict[str, Any]]:
@@ -37,6 +37,8 @@ def bench_dagger(root: Path) -> dict[str, Any]:
     text = []
     for path in runs:
         doc = read_json(path)
+        for r in doc["rounds"]:  # each checkpoint's own report (rows written before it had every part)
+            r["reads"] = checkpoint_reads(Path(r["checkpoint"]), doc["split"]) or r.get("reads")
         name = path.parent.name
         base = _records(path.parent / "round-0" / "eval")
         paired = {
@@ -78,11 +80,13 @@ def _means(seeds: dict[str, Any]) -> list[dict[str, Any]]:
                 "round": k,
                 "seeds": len(rows),
                 **{m: mean([c.get(m) for c in cps]) for m in ("success", "spl", "ne", "stop_rate")},
-                "step0_intact": mean([r.get("step0_intact") for r in reads]),
-                "step0_grids_swapped": mean([r.get("step0_grids_swapped") for r in reads]),
+                **{k: mean([r.get(k) for r in reads]) for k in ("step0_intact", *_SWAPPED)},
             }
         )
     return out
+
+
+_SWAPPED = tuple(f"step0_{p}_swapped" for p in READ_PARTS)
 
 
 def _means_table(means: list[dict[str, Any]]) -> str:
@@ -91,12 +95,13 @@ def _means_table(means: list[dict[str, Any]]) -> str:
 
     lines = [
         "### mean over seeds\n",
-        "| round | seeds | SR % | SPL % | NE m | STOP % | step-0 acc | grids swapped |",
-        "|---:|---:|---:|---:|---:|---:|---:|---:|",
+        "| round | seeds | SR % | SPL % | NE m | STOP % | step-0 acc | grids swapped | instruction swapped | "
+        "prev. actions swapped |",
+        "|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for m in means:
         lines.append(
             f"| {m['round']} | {m['seeds']} | {f(m['success'])} | {f(m['spl'])} | {f(m['ne'], 1, 2)} | "
-            f"{f(m['stop_rate'])} | {f(m['step0_intact'], 1, 3)} | {f(m['step0_grids_swapped'], 1, 3)} |"
+            f"{f(m['stop_rate'])} | " + " | ".join(f(m[k], 1, 3) for k in ("step0_intact", *_SWAPPED)) + " |"
         )
     return "\n".join(lines) + "\n"
